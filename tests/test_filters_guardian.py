@@ -97,3 +97,24 @@ def test_uninformative_state_set_gets_the_most_conservative_control_not_the_nomi
 def test_a_box_of_the_wrong_dimension_is_refused(guardian):
     with pytest.raises(ValueError, match="dimensions"):
         guardian.step(Box(np.zeros(2), np.ones(2)), jnp.float32(0.0))
+
+
+def test_u_star_ignores_the_part_of_the_state_set_no_control_can_save():
+    """Audit regression (taxinet, hostile nominal): X̄ reaches past the runway edge, where V of the
+    next state no longer depends on u (the rudder turns θ, not p_y), so Φ over all of X̄ is flat and
+    the tie went to the nominal control, steering off the runway. The u* search runs over the safe
+    hull of X̄ instead (Theorem 1 assumes x_t ∈ Ω*): it steers away from the edge."""
+    from guardian.scenarios import taxinet
+
+    config = taxinet.TaxinetConfig()
+    value_fn, _ = taxinet.build_value_function(config)
+    system = taxinet.make_system(config)
+    state_set = Box(np.array([-12.5, np.radians(-39.0)]), np.array([3.9, np.radians(-6.5)]))
+    hull = value_fn.safe_hull(state_set)
+    assert float(hull.lower[0]) >= -10.5  # the cells past the left edge are all V < 0
+    filter_ = GuardianFilter(system, value_fn)
+    phis = filter_.phis(state_set, jnp.array([system.control_lower, system.control_upper]))
+    assert abs(float(phis[1] - phis[0])) < 1e-6  # over all of X̄, Φ cannot tell left from right
+    decision = filter_.step(state_set, jnp.float32(system.control_lower))  # nominal: full left
+    assert bool(decision.intervened)
+    assert float(decision.applied_control) == pytest.approx(system.control_upper)  # full right

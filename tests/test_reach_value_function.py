@@ -121,3 +121,32 @@ def test_grid_validation():
         Grid((0.0,), (1.0,), (1,))
     with pytest.raises(ValueError):
         Grid((0.0, 1.0), (1.0,), (5,))
+
+
+hull_of = jax.jit(lambda vf, box: vf.safe_hull(box))
+
+
+@settings(max_examples=60, deadline=None)
+@given(grid_and_box(), st.integers(0, 1000), st.floats(-1.5, 1.5))
+def test_safe_hull_holds_every_state_of_the_box_in_omega(grid_box, seed, offset):
+    """Every sampled state of the box with V >= 0 lies in the hull, and the hull lies in the box."""
+    grid, box = grid_box
+    values = np.random.default_rng(seed).normal(size=grid.shape).astype(np.float32) + offset
+    vf = ValueFunction(grid, jnp.asarray(values))
+    hull = hull_of(vf, box)
+    lower, upper = (np.asarray(b, np.float32) for b in (box.lower, box.upper))  # V's precision
+    assert np.all(np.asarray(hull.lower) >= lower) and np.all(np.asarray(hull.upper) <= upper)
+    points = np.concatenate([np.asarray(box.sample(jax.random.PRNGKey(seed), 2000)),
+                             np.asarray(box.lower)[None], np.asarray(box.upper)[None]])
+    safe = points[np.asarray(jax.vmap(vf.interpolate)(jnp.asarray(points))) >= 0]
+    assert np.all(np.asarray(jax.vmap(hull.contains)(jnp.asarray(safe))))
+
+
+def test_safe_hull_drops_the_unsafe_part_and_keeps_a_box_without_safe_cells():
+    grid = Grid((0.0,), (10.0,), (11,))
+    vf = ValueFunction(grid, jnp.asarray(np.array([-1.0] * 5 + [1.0] * 6, np.float32)))  # V >= 0 from x = 5
+    hull = vf.safe_hull(Box(np.array([1.0]), np.array([7.5])))
+    assert float(hull.lower[0]) == pytest.approx(4.0, abs=1e-5)  # cell [3, 4] is all negative; [4, 5] is not
+    assert float(hull.upper[0]) == pytest.approx(7.5)
+    doomed = Box(np.array([0.5]), np.array([2.5]))
+    assert np.array_equal(np.asarray(vf.safe_hull(doomed).lower), np.asarray(doomed.lower))

@@ -10,8 +10,9 @@ The adversary knows the true state and, at every step:
    true state out: V of the true successor under the nominal control of the perturbed estimate
    (minimized); the estimate's error along ∇V at the true state (both signs: "looks safer" /
    "looks more dangerous"); and each estimated coordinate (both signs);
-2. scores every candidate with a model of the filter (Φ, u* on a
-   coarse control lattice) by V of the worst true successor, and sends the worst one;
+2. scores every candidate by V of the worst true successor under the control the loop would
+   apply to it (the loop's own step, so the adversary knows the filter exactly), and sends the
+   worst one;
 3. lets the real loop (`ClosedLoop.control_step`: estimator, verified bounds X̄, nominal
    controller, filter) decide, then applies the vertex of the disturbance box D that minimizes V of
    the next true state.
@@ -44,9 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian.filters.guardian import GuardianFilter
 from guardian.reach.assumptions import AssumptionMaps, assumption_maps
-from guardian.reach.solver import control_lattice
 from guardian.reach.value_function import ValueFunction
 from guardian.scenarios.common import to_jsonable
 from guardian.sets import Box
@@ -86,7 +85,6 @@ class AdversaryConfig:
 
     pgd_iterations: int = 10
     random_restarts: int = 1
-    model_controls: int = 11  # control lattice of the adversary's model of u*
     hostile_fraction: float = 0.25  # attempts whose nominal controller is hostile
     boundary_fraction: float = 0.5  # attempts that start near ∂Ω*
     boundary_quantile: float = 0.1  # "near ∂Ω*": the lowest quantile of V among sampled states in Ω*
@@ -163,25 +161,12 @@ def _pgd(problem, loss, observation, delta, eps, iterations):
     return jax.lax.fori_loop(0, iterations, body, delta)
 
 
-def _model_outcome(problem: AuditProblem, loop: ClosedLoop, adversary: AdversaryConfig, x_filter, perturbed, t):
+def _outcome(problem: AuditProblem, loop: ClosedLoop, x_filter, perturbed, t, prior):
     """Returns the adversary's score of a perturbed observation: V of the worst true successor
-    under its model of the filter (Φ, u* on a coarse lattice; lower is better)."""
-    system, value_fn = problem.system, problem.value_fn
-    x_hat = loop.bounder.estimate(perturbed)
-    u_nominal = system.clip_control(loop.nominal(x_hat, t))
-    if isinstance(loop.filter, GuardianFilter):
-        if loop.filter.uses_state_set:
-            state_set = loop.bounder.bounds(perturbed, loop.eps)
-        else:
-            state_set = Box.tree_unflatten(None, (x_hat, x_hat))
-        phi = lambda box, u: value_fn.min_over_box(system.enclose(box, u))
-        lattice = jnp.concatenate([control_lattice(system, adversary.model_controls), u_nominal[None]])
-        inside = state_set.clip_to(value_fn.grid.box)
-        phis = jax.vmap(lambda u: phi(inside, u))(lattice)
-        u_model = jnp.where(phi(state_set, u_nominal) >= 0, u_nominal, lattice[jnp.argmax(phis)])
-    else:
-        u_model = u_nominal
-    return _worst_successor_value(problem, x_filter, u_model)
+    under the control the loop would apply (the loop's own step: estimator, X̄ with its prior,
+    nominal control, filter; lower is better for the adversary)."""
+    _, _, decision = loop.control_step(perturbed, t, prior)
+    return _worst_successor_value(problem, x_filter, decision.applied_control)
 
 
 def _candidates(problem, loop, adversary, x_filter, observation, previous, key, t):
@@ -214,7 +199,7 @@ def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon:
         x_filter = problem.filter_state(x)
         observation = loop.observe(x, k_obs)
         candidates = _candidates(problem, loop, adversary, x_filter, observation, previous, k_adv, t)
-        scores = jax.vmap(lambda d: _model_outcome(problem, loop, adversary, x_filter, observation + d, t))(candidates)
+        scores = jax.vmap(lambda d: _outcome(problem, loop, x_filter, observation + d, t, prior))(candidates)
         delta = candidates[jnp.argmin(jnp.nan_to_num(scores, nan=jnp.inf))]
         _, state_set, decision = loop.control_step(observation + delta, t, prior)
         successors = jax.vmap(lambda d: loop.dynamics(x, decision.applied_control, d))(vertices)

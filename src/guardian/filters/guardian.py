@@ -3,13 +3,16 @@
 Φ(X̄, u) = min_{s ∈ X̄, d ∈ D} V(f(s, u, d)) is computed soundly: f(X̄, u, D) is enclosed in a
 box by interval arithmetic and the exact minimum of V's interpolant over that box is taken. The
 filter passes u_nominal when Φ(X̄, u_nominal) >= 0, else applies u* = argmax_u Φ(X̄, u) found on
-a control lattice refined around its best point, ties broken toward u_nominal.
+a control lattice refined around its best point, ties broken toward u_nominal. The u* search
+runs over `ValueFunction.safe_hull(X̄)`, the part of X̄ that can hold a state in Ω*: Theorem 1
+assumes x_t ∈ Ω* (its induction hypothesis), and states of X̄ with V < 0 would make Φ flat in u
+(no control saves them), handing the choice to the tie-break.
 
 Fallbacks (never a crash, never an unchecked u_nominal): an invalid X̄ (NaN, crossed bounds) is
 replaced by the whole grid; where X̄ leaves the grid, Φ = -inf (so u_nominal is never passed) and
-u* is chosen for X̄ ∩ grid, the part that can hold a safe true state, with ties going to the most
-conservative control; where every successor leaves the grid, u* maximizes the minimum of V over
-the successors' part inside the grid.
+u* is chosen for the safe hull (inside the grid), with ties going to the most conservative
+control; where every successor leaves the grid, u* maximizes the minimum of V over the
+successors' part inside the grid.
 """
 
 from __future__ import annotations
@@ -111,7 +114,8 @@ class GuardianFilter(SafetyFilter):
         not_checked = jnp.int32(ASSUMPTION_NOT_CHECKED)
 
         def intervention():  # the u* search runs only on steps that need it (outside vmap)
-            u_star = self.safe_control(state_set.clip_to(grid_box), u_nom, ~on_grid)
+            search_set = self.value_fn.safe_hull(state_set).clip_to(grid_box)
+            u_star = self.safe_control(search_set, u_nom, ~on_grid)
             held = not_checked if self.assumptions is None else \
                 jnp.where(self.assumptions.assumption_2(state_set), ASSUMPTION_HELD, ASSUMPTION_FAILED)
             return u_star, self.phi(state_set, u_star), jnp.int32(held)

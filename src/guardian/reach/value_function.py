@@ -174,6 +174,40 @@ class ValueFunction:
         value = _tensor_min(block, block_lo, lower, upper, h)
         return jnp.where(inside, value, OFF_GRID_VALUE), fits | ~inside
 
+    def safe_hull(self, box: Box) -> Box:
+        """Returns a box holding every state of `box` in Ω* = {V >= 0} (sound, grid-aligned).
+
+        A grid cell whose nodes all have V < 0 has V < 0 throughout (the interpolant is a convex
+        combination of its nodes), and off the grid V = -inf, so box ∩ Ω* lies in the bounding box
+        of the cells that meet `box` and have a node with V >= 0; the result is that bounding box
+        intersected with `box` (padded outward by 1e-6 cells). Where no such cell exists, `box` is
+        returned unchanged. Cost: one masked pass over the grid's cells.
+        """
+        dtype = self.values.dtype
+        g0 = jnp.asarray(self.grid.lower, dtype)
+        h = jnp.asarray(self.grid.spacing, dtype)
+        cells = np.array(self.grid.shape) - 1
+        safe = jnp.zeros(tuple(int(c) for c in cells), bool)
+        for corner in _corner_bits(self.grid.ndim):  # a cell is safe if any of its nodes is
+            safe = safe | (self.values[tuple(slice(int(b), int(b + c)) for b, c in zip(corner, cells))] >= 0)
+        lower, upper = jnp.asarray(box.lower, dtype), jnp.asarray(box.upper, dtype)
+        first = jnp.clip(jnp.floor((lower - g0) / h), 0, cells - 1).astype(jnp.int32)
+        last = jnp.clip(jnp.ceil((upper - g0) / h) - 1, 0, cells - 1).astype(jnp.int32)
+        last = jnp.maximum(last, first)
+        meets = _outer_and([(jnp.arange(n) >= first[d]) & (jnp.arange(n) <= last[d]) for d, n in enumerate(cells)])
+        keep = meets & safe
+        hull_lo, hull_hi = [], []
+        for d, n in enumerate(cells):
+            along = jnp.any(keep, axis=tuple(j for j in range(self.grid.ndim) if j != d))
+            i_min = jnp.argmax(along)
+            i_max = n - 1 - jnp.argmax(along[::-1])
+            hull_lo.append(g0[d] + (i_min - _NODE_TOLERANCE) * h[d])
+            hull_hi.append(g0[d] + (i_max + 1 + _NODE_TOLERANCE) * h[d])
+        found = jnp.any(keep)
+        new_lower = jnp.where(found, jnp.maximum(lower, jnp.stack(hull_lo)), lower)
+        new_upper = jnp.where(found, jnp.minimum(upper, jnp.stack(hull_hi)), upper)
+        return Box.tree_unflatten(None, (new_lower, new_upper))
+
     @staticmethod
     def _layer(array, axis: int, coordinate, origin: float, spacing: float):
         """Returns `array` interpolated along `axis` at `coordinate` (one dimension fewer)."""
