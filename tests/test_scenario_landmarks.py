@@ -9,8 +9,8 @@ from hypothesis import given, settings, strategies as st
 
 from guardian import nn
 from guardian.filters import GuardianFilter
-from guardian.range_sensor import (condition_number, fisher_information, history_observation, landmarks, ranges,
-                                   stationary_observation)
+from guardian.range_sensor import (condition_number, fisher_information, history_observation, landmarks,
+                                   least_squares_shift, range_jacobian, ranges, stationary_observation)
 from guardian.scenarios import landmarks as scenario
 from guardian.scenarios.landmarks_train import TrainingConfig, dataset, load_or_train, model_path
 from guardian.sets import Box
@@ -50,6 +50,27 @@ def test_triangle_layout_is_poorly_conditioned_along_its_diagonal():
     off_line = [kappa(2.5, 2.5), kappa(7.5, 7.5)]
     assert min(on_line) > 2.5 * max(off_line)
     assert min(on_line + off_line) >= 1.0
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.5, 9.5), st.floats(0.5, 9.5), st.sampled_from(["square", "triangle"]), st.integers(0, 100))
+def test_least_squares_shift_is_the_worst_move_of_the_fix(x, y, layout, seed):
+    """No range perturbation within ε moves the linearized fix further; a cube vertex reaches it."""
+    marks = jnp.asarray(landmarks(layout))
+    p = jnp.array([x, y], jnp.float32)
+    shift = float(least_squares_shift(p, marks, 0.05))
+    pseudo_inverse = np.linalg.pinv(np.asarray(range_jacobian(p, marks)))
+    deltas = np.random.default_rng(seed).uniform(-0.05, 0.05, (2000, 4))
+    moves = np.linalg.norm(deltas @ pseudo_inverse.T, axis=1)
+    assert moves.max() <= shift * (1 + 1e-5)
+    vertices = 0.05 * np.sign(np.random.default_rng(seed).uniform(-1, 1, (4000, 4)))
+    assert np.linalg.norm(vertices @ pseudo_inverse.T, axis=1).max() == pytest.approx(shift, rel=1e-4)
+
+
+def test_least_squares_shift_at_the_square_centre_is_sqrt2_eps():
+    # J⁺ = Jᵀ / 2 there, and the sign pattern (+, -, +, -) adds the four unit vectors to (4, 0)/√2
+    assert float(least_squares_shift(jnp.array([5.0, 5.0]), jnp.asarray(landmarks("square")), 0.05)) == \
+        pytest.approx(np.sqrt(2) * 0.05, rel=1e-5)
 
 
 def test_history_is_newest_first_and_shifts_through_the_dynamics():

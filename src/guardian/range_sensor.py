@@ -4,9 +4,13 @@ y_i = ‖ℓ_i − p‖ (m) for landmarks ℓ_i ∈ R², i = 1..4. The estimator
 measurements stacked newest first, [y_t, y_{t−1}, y_{t−2}] (12 entries). The paper's analog of
 the Fisher information is I(p) = JᵀJ / ε² with J = ∂h/∂p (4×2), and κ(p) = λ₁(I)/λ₂(I), its
 condition number: large κ means the ranges carry little information in one direction.
+`least_squares_shift` is the physical scale of an ε-attack: how far it can move the position of
+the (linearized) least-squares fix from the four ranges.
 """
 
 from __future__ import annotations
+
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -58,3 +62,13 @@ def condition_number(position: jax.Array, landmark_positions: jax.Array, eps: fl
     """Returns κ(p) = λ₁(I(p)) / λ₂(I(p)) >= 1 (inf where I is singular)."""
     eigenvalues = jnp.linalg.eigvalsh(fisher_information(position, landmark_positions, eps))
     return eigenvalues[-1] / eigenvalues[0]
+
+
+def least_squares_shift(position: jax.Array, landmark_positions: jax.Array, eps: float) -> jax.Array:
+    """Returns max over ‖Δy‖∞ <= ε of ‖J⁺ Δy‖₂ (m): the largest move of the linearized least-squares
+    position fix at `position` (2,) when every range is perturbed by at most ε (at a vertex of the
+    ε-cube, as the map is linear)."""
+    pseudo_inverse = jnp.linalg.pinv(range_jacobian(position, landmark_positions))  # (2, L)
+    num = pseudo_inverse.shape[1]
+    signs = jnp.asarray(list(itertools.product((-1.0, 1.0), repeat=num)), dtype=pseudo_inverse.dtype)
+    return eps * jnp.max(jnp.linalg.norm(signs @ pseudo_inverse.T, axis=1))

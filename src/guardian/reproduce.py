@@ -171,7 +171,7 @@ def _landmark_claims() -> tuple[Claim, ...]:
                                                  panel(m, l + "/guardian")["trajectories_leaving_square"] == 0)))
         claims.append(Claim(f"{layout}: under the standard HJ filter some trajectories leave",
                             lambda m, l=layout: (f"{panel(m, l + '/hj')['trajectories_leaving_square']} of "
-                                                 f"{panel(m, l + '/hj')['trajectories']} leave",
+                                                 f"{panel(m, l + '/hj')['trajectories']} leave; " + _attack_scale(m, l),
                                                  panel(m, l + "/hj")["trajectories_leaving_square"] > 0)))
     claims += [
         Claim("triangle: larger estimation error near the diagonal x + y = 10",
@@ -187,6 +187,14 @@ def _landmark_claims() -> tuple[Claim, ...]:
                          panel(m, "triangle/guardian")["step_time_ms"] < 0.5)),
     ]
     return tuple(claims)
+
+
+def _attack_scale(m, layout: str) -> str:
+    scale, hj = m["layouts"][layout]["attack_scale"], m["panels"][layout + "/hj"]
+    return (f"under attack the estimated position is off by at most {hj['position_error_max']:.2f} m "
+            f"(an ε-attack moves the least-squares fix by at most "
+            f"{scale['least_squares_shift_on_circle_max_m']:.2f} m on the circle), "
+            f"and the circle keeps {scale['circle_distance_to_edge_m']:.1f} m from the edge")
 
 
 def _landmarks_config(module, quick):

@@ -31,7 +31,7 @@ from guardian import cache
 from guardian.attacks import PGD
 from guardian.bounds import PointBounder
 from guardian.filters import Decision, GuardianFilter, HJFilter, SafetyFilter
-from guardian.range_sensor import condition_number, landmarks, ranges, stationary_observation
+from guardian.range_sensor import condition_number, landmarks, least_squares_shift, ranges, stationary_observation
 from guardian.reach import Grid, SolverConfig, solve_discrete
 from guardian.reach.assumptions import assumption_maps
 from guardian.reach.invariance import safe_set_mask
@@ -262,6 +262,27 @@ def vulnerability_maps(config: LandmarksConfig, layout: str, bounder: CrownBound
         "correlation_log_kappa_log_nnv_volume": float(np.corrcoef(log_kappa, log_nnv)[0, 1]),
         "kappa_range": [float(np.min(kappa)), float(np.max(kappa))],
         "volume_range": [float(np.min(volume)), float(np.max(volume))],
+        "attack_scale": attack_scale(config, landmark_positions, positions),
+    }
+
+
+def attack_scale(config: LandmarksConfig, landmark_positions, positions) -> dict:
+    """Returns how far an ε-attack can move the least-squares position fix (m): the maximum over
+    the analysis grid, and on the nominal circle (max, mean within 1 m of the diagonal x + y = 10
+    and elsewhere), beside the circle's distance to the square's edge."""
+    shift = lambda p: least_squares_shift(p, landmark_positions, config.eps)
+    angles = jnp.linspace(0.0, 2 * np.pi, 360, endpoint=False)
+    circle = jnp.asarray(config.circle_centre) + config.circle_radius * jnp.stack([jnp.cos(angles), jnp.sin(angles)], 1)
+    on_grid, on_circle = (np.asarray(jax.vmap(shift)(jnp.asarray(p, jnp.float32))) for p in (positions, circle))
+    near = diagonal_distance(np.asarray(circle)) < 1.0
+    centre = np.asarray(config.circle_centre)
+    return {
+        "least_squares_shift_max_m": float(on_grid.max()),
+        "least_squares_shift_on_circle_max_m": float(on_circle.max()),
+        "least_squares_shift_on_circle_near_diagonal_m": float(on_circle[near].mean()),
+        "least_squares_shift_on_circle_off_diagonal_m": float(on_circle[~near].mean()),
+        "circle_distance_to_edge_m": float(min(np.min(centre - config.safe_lower), np.min(config.safe_upper - centre))
+                                           - config.circle_radius),
     }
 
 
