@@ -20,8 +20,8 @@ The adversary knows the true state and, at every step:
 A quarter of the attempts (`hostile_fraction`) replace the nominal controller by a hostile one that
 picks the control bound with the lower worst-case V at the estimate: Theorem 1 holds for any
 nominal control. Every step records c(x_t), V(x_t), whether the filter intervened, whether the
-paper's Assumption 2 held at X̄_t (`AssumptionMaps.assumption_2`, on the grid) and whether X̄_t
-held the true state. A step "under the guarantee" is one with V(x_t) >= 0, x_t ∈ X̄_t, and either
+paper's Assumption 2 held (`Decision.assumption_2`: the filter checks it at the safe hull of X̄_t
+at its interventions) and whether X̄_t held the true state. A step "under the guarantee" is one with V(x_t) >= 0, x_t ∈ X̄_t, and either
 no intervention (Φ(X̄_t, u_nominal) >= 0, sound) or Assumption 2 held; Theorem 1 then claims
 V(x_{t+1}) >= 0, and a step where that fails is a guarantee failure.
 
@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian.filters import ASSUMPTION_HELD
 from guardian.reach.assumptions import AssumptionMaps, assumption_maps
 from guardian.reach.value_function import ValueFunction
 from guardian.scenarios.common import to_jsonable
@@ -204,7 +205,7 @@ def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon:
         _, state_set, decision = loop.control_step(observation + delta, t, prior)
         successors = jax.vmap(lambda d: loop.dynamics(x, decision.applied_control, d))(vertices)
         x_next = successors[jnp.argmin(jax.vmap(value)(successors))]
-        held = problem.assumptions.assumption_2(state_set) if problem.assumptions is not None else jnp.asarray(False)
+        held = decision.assumption_2 == ASSUMPTION_HELD  # checked by the filter at its interventions
         record = (decision.intervened, held, state_set.contains(x_filter), decision.fault != 0)
         return (x_next, delta, loop.prediction(state_set, decision), key), (x, record)
 
@@ -287,8 +288,9 @@ def scalar_problem(config=None, cache_dir=None, filter_name: str = "guardian") -
     config = scalar.ScalarConfig() if config is None else config
     value_fn, _ = scalar.build_value_function(config, cache_dir)
     system = scalar.make_system(config)
-    loop = scalar.make_loop(config, scalar.make_filters(config, value_fn)[filter_name])
-    return AuditProblem(loop, system, value_fn, assumption_maps(system, value_fn), system.disturbance,
+    assumptions = assumption_maps(system, value_fn)
+    loop = scalar.make_loop(config, scalar.make_filters(config, value_fn, assumptions)[filter_name])
+    return AuditProblem(loop, system, value_fn, assumptions, system.disturbance,
                         filter_state=lambda x: x, lift=lambda key, states: states, time_span=config.duration)
 
 
@@ -303,14 +305,14 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian") 
     observe, estimator, calibration = taxinet.make_camera(config)
     bounder = taxinet.make_bounder(config, estimator, calibration)
     system = taxinet.make_system(config)
-    filters = taxinet.make_filters(config, value_fn)
-    loop = taxinet.make_loop(config, filters[filter_name], observe, bounder)
+    assumptions = assumption_maps(system, value_fn)
+    loop = taxinet.make_loop(config, taxinet.make_filters(config, value_fn, assumptions)[filter_name], observe, bounder)
 
     def lift(key, states):
         down_track = jax.random.uniform(key, (states.shape[0], 1), minval=0.0, maxval=1000.0)
         return jnp.concatenate([down_track, states], axis=1)
 
-    return AuditProblem(loop, system, value_fn, assumption_maps(system, value_fn), plant_disturbance_box(),
+    return AuditProblem(loop, system, value_fn, assumptions, plant_disturbance_box(),
                         filter_state=lambda x: x[1:], lift=lift, observation_lower=0.0, observation_upper=1.0,
                         initial_region=taxinet.calibrated_region(config))
 

@@ -92,7 +92,8 @@ class GuardianFilter(SafetyFilter):
         return u_star
 
     def step(self, state_set: Box, u_nominal: jax.Array) -> Decision:
-        """Returns the Decision: u_nominal if Φ(X̄, u_nominal) >= 0, else u*."""
+        """Returns the Decision: u_nominal if Φ(X̄, u_nominal) >= 0, else u* (argmax Φ over the
+        safe hull of X̄, where Assumption 2 is checked given `assumptions`)."""
         if state_set.lower.shape != (self.system.state_dim,):
             raise ValueError(f"state_set must have {self.system.state_dim} dimensions, "
                              f"got a box of shape {state_set.lower.shape}")
@@ -114,10 +115,10 @@ class GuardianFilter(SafetyFilter):
         not_checked = jnp.int32(ASSUMPTION_NOT_CHECKED)
 
         def intervention():  # the u* search runs only on steps that need it (outside vmap)
-            search_set = self.value_fn.safe_hull(state_set).clip_to(grid_box)
-            u_star = self.safe_control(search_set, u_nom, ~on_grid)
+            hull = self.value_fn.safe_hull(state_set).clip_to(grid_box)
+            u_star = self.safe_control(hull, u_nom, ~on_grid)
             held = not_checked if self.assumptions is None else \
-                jnp.where(self.assumptions.assumption_2(state_set), ASSUMPTION_HELD, ASSUMPTION_FAILED)
+                jnp.where(self.assumptions.assumption_2(hull), ASSUMPTION_HELD, ASSUMPTION_FAILED)
             return u_star, self.phi(state_set, u_star), jnp.int32(held)
 
         applied, phi_applied, assumption_2 = jax.lax.cond(
