@@ -191,10 +191,10 @@ def _landmark_claims() -> tuple[Claim, ...]:
 
 def _attack_scale(m, layout: str) -> str:
     scale, hj = m["layouts"][layout]["attack_scale"], m["panels"][layout + "/hj"]
-    return (f"under attack the estimated position is off by at most {hj['position_error_max']:.2f} m "
-            f"(an ε-attack moves the least-squares fix by at most "
-            f"{scale['least_squares_shift_on_circle_max_m']:.2f} m on the circle), "
-            f"and the circle keeps {scale['circle_distance_to_edge_m']:.1f} m from the edge")
+    return (f"{hj['interventions']} interventions; the attacked trajectories keep {hj['min_margin']:.2f} m from "
+            f"the edge (estimate off by at most {hj['position_error_max']:.2f} m and "
+            f"{hj['velocity_error_max']:.2f} m/s; an ε-attack moves the least-squares position fix by at most "
+            f"{scale['least_squares_shift_on_circle_max_m']:.2f} m on the circle)")
 
 
 def _landmarks_config(module, quick):
