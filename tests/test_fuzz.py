@@ -296,9 +296,11 @@ CROWN = jax.jit(lambda bounder, observation, eps: bounder.bounds(observation, ep
 @example(0, [0.0, 0.0, 0.0], 0.0, 1.0)  # zero eps: a point
 @example(0, [0.0, 0.0, 0.0], 1e30, 1.0)  # huge eps
 @example(0, [0.0, 0.0, 1.7e38], 0.0, 1e-3)  # CROWN overflows: NaN bounds (eagerly: a ValueError from Box)
+@example(0, [0.0, 0.0, 0.0], -3.2470318121067063e-41, 1e-3)  # a negative denormal: XLA reads it as -0
 def test_crown_bounds_are_sound_or_unusable(seed, observation, eps, scale):
     bounder = CrownBounder(small_network(seed, scale=scale), jnp.zeros(2))
-    y, eps = np.array(observation, np.float32), np.float32(eps)  # as the bounder sees them
+    y, eps = np.array(observation, np.float32), np.float32(eps)  # as the bounder sees them:
+    eps = np.float32(0.0) if abs(eps) < np.finfo(np.float32).tiny else eps  # XLA on CPU flushes denormals
     box = CROWN(bounder, jnp.asarray(y), eps)
     lower, upper = np.asarray(box.lower), np.asarray(box.upper)
     if not (np.isfinite(lower).all() and np.isfinite(upper).all()):

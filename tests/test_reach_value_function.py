@@ -135,7 +135,8 @@ def test_safe_hull_holds_every_state_of_the_box_in_omega(grid_box, seed, offset)
     vf = ValueFunction(grid, jnp.asarray(values))
     hull = hull_of(vf, box)
     lower, upper = (np.asarray(b, np.float32) for b in (box.lower, box.upper))  # V's precision
-    assert np.all(np.asarray(hull.lower) >= lower) and np.all(np.asarray(hull.upper) <= upper)
+    tiny = 1e-37  # XLA on CPU flushes float32 denormals to zero
+    assert np.all(np.asarray(hull.lower) >= lower - tiny) and np.all(np.asarray(hull.upper) <= upper + tiny)
     points = np.concatenate([np.asarray(box.sample(jax.random.PRNGKey(seed), 2000)),
                              np.asarray(box.lower)[None], np.asarray(box.upper)[None]])
     safe = points[np.asarray(jax.vmap(vf.interpolate)(jnp.asarray(points))) >= 0]
@@ -148,5 +149,8 @@ def test_safe_hull_drops_the_unsafe_part_and_keeps_a_box_without_safe_cells():
     hull = vf.safe_hull(Box(np.array([1.0]), np.array([7.5])))
     assert float(hull.lower[0]) == pytest.approx(4.0, abs=1e-5)  # cell [3, 4] is all negative; [4, 5] is not
     assert float(hull.upper[0]) == pytest.approx(7.5)
-    doomed = Box(np.array([0.5]), np.array([2.5]))
-    assert np.array_equal(np.asarray(vf.safe_hull(doomed).lower), np.asarray(doomed.lower))
+    for unchanged in (Box(np.array([0.5]), np.array([2.5])), Box(np.array([12.0]), np.array([15.0]))):  # V < 0; off grid
+        hull = vf.safe_hull(unchanged)
+        assert float(hull.lower[0]) == unchanged.lower[0] and float(hull.upper[0]) == unchanged.upper[0]
+    partly_off = vf.safe_hull(Box(np.array([6.0]), np.array([14.0])))
+    assert float(partly_off.lower[0]) == 6.0 and float(partly_off.upper[0]) == pytest.approx(10.0, abs=1e-5)

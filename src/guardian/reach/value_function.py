@@ -180,8 +180,9 @@ class ValueFunction:
         A grid cell whose nodes all have V < 0 has V < 0 throughout (the interpolant is a convex
         combination of its nodes), and off the grid V = -inf, so box ∩ Ω* lies in the bounding box
         of the cells that meet `box` and have a node with V >= 0; the result is that bounding box
-        intersected with `box` (padded outward by 1e-6 cells). Where no such cell exists, `box` is
-        returned unchanged. Cost: one masked pass over the grid's cells.
+        intersected with `box` (padded outward by 1e-6 cells). Where no such cell exists (also for
+        a box off the grid or invalid), `box` is returned unchanged. Cost: one masked pass over the
+        grid's cells.
         """
         dtype = self.values.dtype
         g0 = jnp.asarray(self.grid.lower, dtype)
@@ -203,7 +204,8 @@ class ValueFunction:
             i_max = n - 1 - jnp.argmax(along[::-1])
             hull_lo.append(g0[d] + (i_min - _NODE_TOLERANCE) * h[d])
             hull_hi.append(g0[d] + (i_max + 1 + _NODE_TOLERANCE) * h[d])
-        found = jnp.any(keep)
+        overlaps = jnp.all((lower <= g0 + cells * h) & (upper >= g0)) & box.is_valid()
+        found = jnp.any(keep) & overlaps
         new_lower = jnp.where(found, jnp.maximum(lower, jnp.stack(hull_lo)), lower)
         new_upper = jnp.where(found, jnp.minimum(upper, jnp.stack(hull_hi)), upper)
         return Box.tree_unflatten(None, (new_lower, new_upper))
