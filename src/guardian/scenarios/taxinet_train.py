@@ -10,6 +10,10 @@ attack budget is measured on the same held-out images. The calibration uses the 
 images with |p_y| <= 10 m (the runway, where Theorem 1 needs x_t ∈ X̄_t); beyond the edge the
 runway leaves the view and the error grows. `--certified` adds the IBP width penalty of
 certified training in a second phase.
+
+The shipped files were trained by this command at commit e1876a8 (seed 0), where it reproduces
+them exactly; later code orders the IBP penalty's float operations differently, so a re-run now
+gives another network of the same recipe (docs/taxinet.md: how much the runway result varies).
 """
 
 from __future__ import annotations
