@@ -80,7 +80,8 @@ def _taxinet_claims(camera: str) -> tuple[Claim, ...]:
               lambda m: (f"min margin {_filters(m, 'guardian')['min_margin_m']:.2f} m, "
                          f"{_filters(m, 'guardian')['interventions']} interventions",
                          not _filters(m, "guardian")["left_runway"])),
-        Claim(f"{camera} camera: 0 sampled rollouts consistent with the observations leave the runway",
+        Claim(f"{camera} camera: 0 sampled rollouts consistent with the observations leave the runway"
+              + (" (the shipped estimator; retrained ones: docs/taxinet.md)" if camera == "render" else ""),
               lambda m: (f"{mc(m)['departures']} of {mc(m)['num_rollouts'] - mc(m)['rejected_starts']}",
                          mc(m)["departures"] == 0)),
         Claim(f"{camera} camera: filter step (CROWN + Φ + u*) under 1 ms (paper: 32 ms)",
