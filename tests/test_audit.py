@@ -24,11 +24,25 @@ def test_guardian_survives_a_small_campaign(problems):
     assert result["interventions"] > 0  # the adversary made the filter act
     assert result["true_state_outside_state_set_steps"] == 0  # X̄ holds the true state (padded bounds)
     assert result["hostile_nominal_attempts"] > 0
+    widths = result["state_set_width"]
+    assert widths["first_step_median_violating"] is None  # no violating attempt to describe
+    assert 0 < widths["all_steps_median"][0] < float("inf") and 0 < widths["first_step_median"][0] < float("inf")
 
 
 def test_the_adversary_breaks_the_point_estimate_filter(problems):
     result = audit.campaign(problems["hj"], trials=100, horizon=60, seed=3, batch_size=100, adversary=ADVERSARY)
     assert result["violations"] > 0  # the campaign has teeth: the standard HJ filter is unsafe here
+    assert result["state_set_width"]["first_step_median_violating"] == [0.0]  # it acts on the point estimate
+
+
+def test_width_summary_counts_non_finite_widths_as_infinite():
+    import numpy as np
+
+    widths = np.array([[[1.0], [5.0]], [[np.nan], [2.0]], [[3.0], [np.inf]]])  # (attempts, steps, n)
+    summary = audit._width_summary(widths, np.array([True, True, False]))
+    assert summary["first_step_median"] == [3.0]  # median of 1, inf, 3
+    assert summary["first_step_median_violating"] == [float("inf")]  # median of 1 and inf
+    assert summary["all_steps_median"] == [4.0]  # median of 1, 5, inf, 2, 3, inf
 
 
 def test_initial_states_lie_in_the_safe_set_and_some_near_its_boundary(problems):

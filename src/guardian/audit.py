@@ -186,7 +186,8 @@ def _candidates(problem, loop, adversary, x_filter, observation, previous, key, 
 
 def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon: int, hostile, time_offset):
     """Returns one adversarial rollout's records: margins c and values V of the true filter state
-    (horizon + 1,), and per step intervened, assumption_2, covered (x_t ∈ X̄_t), faulted (horizon,)."""
+    (horizon + 1,), per step intervened, assumption_2, covered (x_t ∈ X̄_t), faulted (horizon,), and
+    the widths of X̄_t (horizon, n)."""
     base = problem.loop
     loop = dataclasses.replace(base, nominal=lambda x_hat, t: jnp.where(
         hostile, _hostile_nominal(problem)(x_hat, t), base.nominal(x_hat, t)))
@@ -206,7 +207,7 @@ def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon:
         successors = jax.vmap(lambda d: loop.dynamics(x, decision.applied_control, d))(vertices)
         x_next = successors[jnp.argmin(jax.vmap(value)(successors))]
         held = decision.assumption_2 == ASSUMPTION_HELD  # checked by the filter at its interventions
-        record = (decision.intervened, held, state_set.contains(x_filter), decision.fault != 0)
+        record = (decision.intervened, held, state_set.contains(x_filter), decision.fault != 0, state_set.width)
         return (x_next, delta, loop.prediction(state_set, decision), key), (x, record)
 
     y0 = loop.observe(x0, key)
@@ -250,15 +251,16 @@ def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, ba
         if b == 0:
             first_batch_s = time.perf_counter() - start
     seconds = time.perf_counter() - start
-    margins, values, intervened, held, covered, faulted = (np.concatenate(p)[:trials] for p in zip(*parts))
+    margins, values, intervened, held, covered, faulted, widths = (np.concatenate(p)[:trials] for p in zip(*parts))
     premise = (values[:, :-1] >= 0) & covered & (~intervened | held)
     failures = premise & (values[:, 1:] < 0)
     interventions = int(intervened.sum())
+    violating = np.any(margins < 0, axis=1)
     return {
         "attempts": int(trials),
         "horizon": int(horizon),
         "steps": int(trials * horizon),
-        "violations": int(np.any(margins < 0, axis=1).sum()),
+        "violations": int(violating.sum()),
         "omega_exits": int(np.any(values < 0, axis=1).sum()),
         "min_margin": float(margins.min()),
         "min_value": float(values.min()),
@@ -270,6 +272,7 @@ def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, ba
         "assumption_2_held_fraction": float((intervened & held).sum() / interventions) if interventions else None,
         "true_state_outside_state_set_steps": int((~covered).sum()),
         "fault_steps": int(faulted.sum()),
+        "state_set_width": _width_summary(widths, violating),
         "hostile_nominal_attempts": int(np.asarray(hostile[:trials]).sum()),
         "near_boundary_attempts": int(round(adversary.boundary_fraction * total)) if total == trials else None,
         "seconds": seconds,
@@ -278,6 +281,15 @@ def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, ba
         "seed": seed,
         "adversary": dataclasses.asdict(adversary),
     }
+
+
+def _width_summary(widths, violating) -> dict:
+    """Returns the median width of X̄ per state dimension (non-finite widths count as infinite):
+    over all steps, at the first step, and at the first step of the violating attempts."""
+    widths = np.where(np.isfinite(widths), widths, np.inf)
+    median = lambda w: np.median(w, axis=0).tolist() if len(w) else None
+    return {"all_steps_median": median(widths.reshape(-1, widths.shape[-1])), "first_step_median": median(widths[:, 0]),
+            "first_step_median_violating": median(widths[violating, 0])}
 
 
 # ----- scenario families ---------------------------------------------------------------------
