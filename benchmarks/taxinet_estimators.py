@@ -59,23 +59,17 @@ def study_row(weight: float, seed: int, rollouts: int, out: Path) -> dict:
 
 def gan_error_by_heading(samples: int = 40_000, limits=(5.0, 10.0, 15.0, 20.0, 30.0), seed: int = 5) -> list[dict]:
     """Returns, per |θ| limit (deg), TinyTaxiNet's max and 99.9th-percentile error [m, deg] on
-    generator images of uniform states (|p_y| <= 10 m, |θ| <= 30°, z uniform in the config's bound)."""
+    `taxinet.gan_samples` over |θ| <= 30°."""
     import jax
-    import jax.numpy as jnp
 
     config = taxinet.TaxinetConfig(camera="gan")
     folder = taxinet.models_dir(config)
     generator, estimator = nn.load(folder / taxinet.GENERATOR_FILE), nn.load(folder / taxinet.TINY_TAXINET_FILE)
-    camera = taxinet.GanCamera(generator, config.gan_latent_bound)
-    k_y, k_h, k_z = jax.random.split(jax.random.PRNGKey(seed), 3)
-    p_y = jax.random.uniform(k_y, (samples,), minval=-10.0, maxval=10.0)
-    heading = jax.random.uniform(k_h, (samples,), minval=-30.0, maxval=30.0)
-    states = jnp.stack([jnp.zeros(samples), p_y, jnp.deg2rad(heading)], axis=1)
-    images = jax.vmap(camera.observe)(states, jax.random.split(k_z, samples))
-    errors = np.abs(np.asarray(nn.forward(estimator, images)) - np.stack([p_y, heading], 1))
+    true, estimates = taxinet.gan_samples(config, generator, estimator, jax.random.PRNGKey(seed), samples, 30.0)
+    errors = np.abs(estimates - true)
     rows = []
     for limit in limits:
-        inside = np.abs(np.asarray(heading)) <= limit
+        inside = np.abs(true[:, 1]) <= limit
         rows.append({"heading_limit_deg": limit, "samples": int(inside.sum()),
                      "max_m_deg": [round(float(v), 2) for v in errors[inside].max(0)],
                      "p99.9_m_deg": [round(float(v), 2) for v in np.quantile(errors[inside], 0.999, axis=0)]})

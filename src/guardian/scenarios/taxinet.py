@@ -158,19 +158,25 @@ def calibrated_region(config: TaxinetConfig) -> Box:
     return Box(-bound, bound)
 
 
-def gan_calibration(config: TaxinetConfig, generator: nn.Network, estimator: nn.Network) -> nn.ErrorCalibration:
-    """Returns TinyTaxiNet's error calibrated on generator images of uniform states (|p_y| <= 10 m,
-    |θ| <= gan_calibration_heading, z uniform), seeded apart from the run."""
+def gan_samples(config: TaxinetConfig, generator: nn.Network, estimator: nn.Network, key: jax.Array, num: int,
+                heading_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (true [p_y m, θ deg], TinyTaxiNet's estimates), each (num, 2), on generator images of
+    uniform states (|p_y| <= 10 m, |θ| <= heading_range deg, z uniform in the config's bound)."""
     camera = GanCamera(generator, config.gan_latent_bound)
-    k_y, k_h, k_z = jax.random.split(jax.random.PRNGKey(config.seed + 1000), 3)
-    n = config.gan_calibration_samples
-    p_y = jax.random.uniform(k_y, (n,), minval=-10.0, maxval=10.0)
-    heading = jax.random.uniform(k_h, (n,), minval=-config.gan_calibration_heading,
-                                 maxval=config.gan_calibration_heading)
-    states = jnp.stack([jnp.zeros(n), p_y, jnp.deg2rad(heading)], axis=1)
-    images = jax.vmap(camera.observe)(states, jax.random.split(k_z, n))
-    estimates = nn.forward(estimator, images)
-    return nn.calibrate_error(np.stack([p_y, heading], 1), np.asarray(estimates), quantile=config.gan_error_quantile)
+    k_y, k_h, k_z = jax.random.split(key, 3)
+    p_y = jax.random.uniform(k_y, (num,), minval=-10.0, maxval=10.0)
+    heading = jax.random.uniform(k_h, (num,), minval=-heading_range, maxval=heading_range)
+    states = jnp.stack([jnp.zeros(num), p_y, jnp.deg2rad(heading)], axis=1)
+    images = jax.vmap(camera.observe)(states, jax.random.split(k_z, num))
+    return np.stack([p_y, heading], 1), np.asarray(nn.forward(estimator, images))
+
+
+def gan_calibration(config: TaxinetConfig, generator: nn.Network, estimator: nn.Network) -> nn.ErrorCalibration:
+    """Returns TinyTaxiNet's error calibrated on `gan_samples` (|θ| <= gan_calibration_heading),
+    seeded apart from the run."""
+    true, estimates = gan_samples(config, generator, estimator, jax.random.PRNGKey(config.seed + 1000),
+                                  config.gan_calibration_samples, config.gan_calibration_heading)
+    return nn.calibrate_error(true, estimates, quantile=config.gan_error_quantile)
 
 
 def make_camera(config: TaxinetConfig) -> tuple:
