@@ -295,7 +295,7 @@ CROWN = jax.jit(lambda bounder, observation, eps: bounder.bounds(observation, ep
 @given(st.integers(0, 2**31 - 1), st.lists(wild, min_size=3, max_size=3), wild, st.sampled_from([1e-3, 1.0, 1e3]))
 @example(0, [0.0, 0.0, 0.0], 0.0, 1.0)  # zero eps: a point
 @example(0, [0.0, 0.0, 0.0], 1e30, 1.0)  # huge eps
-@example(0, [0.0, 0.0, 1.7e38], 0.0, 1e-3)  # CROWN overflows: NaN bounds (eagerly: a ValueError from Box)
+@example(0, [0.0, 0.0, 1.7e38], 0.0, 1e-3)  # a huge observation: CROWN overflows for large weights
 @example(0, [0.0, 0.0, 0.0], -3.2470318121067063e-41, 1e-3)  # a negative denormal: XLA reads it as -0
 def test_crown_bounds_are_sound_or_unusable(seed, observation, eps, scale):
     bounder = CrownBounder(small_network(seed, scale=scale), jnp.zeros(2))
@@ -322,6 +322,11 @@ def test_crown_bounder_refuses_bad_input_outside_jit():
             bounder.bounds(np.array(observation, np.float32), eps)
     with pytest.raises(ValueError, match="estimator_error"):
         CrownBounder(small_network(0), jnp.array([np.nan, 0.0]))
+    steep = CrownBounder(small_network(0, scale=1e3), jnp.zeros(2))  # large weights: CROWN overflows to NaN
+    with pytest.raises(ValueError, match="CrownBounder.bounds: the crown bounds are NaN"):
+        steep.bounds(np.array([0.0, 0.0, 1.7e38], np.float32), 0.0)
+    with pytest.raises(ValueError, match="a NaN weight in the network"):
+        CrownBounder(small_network(0, nan_weight=True), jnp.zeros(2)).bounds(np.zeros(3, np.float32), 0.1)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
