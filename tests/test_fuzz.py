@@ -295,7 +295,7 @@ CROWN = jax.jit(lambda bounder, observation, eps: bounder.bounds(observation, ep
 @given(st.integers(0, 2**31 - 1), st.lists(wild, min_size=3, max_size=3), wild, st.sampled_from([1e-3, 1.0, 1e3]))
 @example(0, [0.0, 0.0, 0.0], 0.0, 1.0)  # zero eps: a point
 @example(0, [0.0, 0.0, 0.0], 1e30, 1.0)  # huge eps
-@example(0, [0.0, 0.0, 1.7e38], 0.0, 1e-3)  # a huge observation: CROWN overflows for large weights
+@example(0, [0.0, 0.0, 1.7e38], 0.0, 1e-3)  # a huge observation (1.7e38): finite bounds here, NaN for large weights
 @example(0, [0.0, 0.0, 0.0], -3.2470318121067063e-41, 1e-3)  # a negative denormal: XLA reads it as -0
 def test_crown_bounds_are_sound_or_unusable(seed, observation, eps, scale):
     bounder = CrownBounder(small_network(seed, scale=scale), jnp.zeros(2))

@@ -29,9 +29,9 @@ class CrownBounder:
     Observations are flattened network inputs (input_size,); eps >= 0 is a scalar or one radius
     per input. `method` is "crown" (default) or "ibp". Both methods jit (`jax.jit(bounder.bounds)`)
     and vmap. Concrete arguments are validated (ValueError for a NaN observation, a negative or
-    NaN eps, a wrong shape, or an input so large that the bounds overflow float32); under jit nothing
-    can raise, and a NaN observation or eps, or a
-    negative eps, gives a Box whose bounds are all NaN, which the filter treats as a fault.
+    NaN eps, a wrong shape, or bounds that come out NaN: a NaN weight, float32 overflow); under jit
+    nothing can raise, and a NaN observation or eps, or a negative eps, gives a Box whose bounds
+    are all NaN, which the filter treats as a fault.
     """
 
     network: Network
@@ -75,7 +75,7 @@ class CrownBounder:
         if _is_concrete(eps) and not (np.asarray(eps) >= 0).all():
             raise ValueError(f"CrownBounder.bounds: eps must be >= 0 and not NaN, got {np.asarray(eps)}")
         box = METHODS[self.method](self.network, Box.tree_unflatten(None, (observation - eps, observation + eps)))
-        if _is_concrete(box.lower) and np.isnan(np.asarray(box.lower)).any() | np.isnan(np.asarray(box.upper)).any():
+        if _is_concrete(box.lower) and (np.isnan(np.asarray(box.lower)).any() or np.isnan(np.asarray(box.upper)).any()):
             raise ValueError(f"CrownBounder.bounds: the {self.method} bounds are NaN: a NaN weight in the network, or "
                              f"float32 overflow for an observation of magnitude up to "
                              f"{float(np.abs(np.asarray(observation)).max()):.3g} and eps up to {float(np.asarray(eps).max()):.3g}")
