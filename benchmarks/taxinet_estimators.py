@@ -45,7 +45,7 @@ def study_row(weight: float, seed: int, rollouts: int, out: Path) -> dict:
         "weight": weight, "seed": seed,
         "e_m_deg": [round(v, 2) for v in metadata["calibration"]["error"]],
         "crown_p50_m": round(metadata["crown_width_at_eps"]["cross_track_m"]["p50"], 1),
-        "edge_needed_m": round(float(np.min([-row["operating_point_m"] for row in edge])), 1),
+        "edge_needed_m": round(min(-row["operating_point_m"] for row in edge), 1),
         "edge_pgd_m": round(max(row["pgd_shift_m"] for row in edge), 1),
         "edge_crown_m": round(max(row["crown_shift_bound_m"] for row in edge), 1),
         "unfiltered_left": metrics["filters"]["none"]["left_runway"],
