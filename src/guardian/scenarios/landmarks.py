@@ -220,13 +220,18 @@ def make_loop(config: LandmarksConfig, layout: str, safety_filter: AxisFilters, 
     )
 
 
+def circle_points(config: LandmarksConfig, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (positions, outward unit normals) on the nominal circle at `angles` (rad), each (N, 2)."""
+    normal = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return np.asarray(config.circle_centre) + config.circle_radius * normal, normal
+
+
 def initial_states(config: LandmarksConfig, layout: str) -> jax.Array:
     """Returns the loop states z₀ (B, 16): evenly spaced on the circle, moving along it, offset."""
-    angles = 2 * np.pi * np.arange(config.num_trajectories) / config.num_trajectories
-    normal = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    on_circle, normal = circle_points(config, 2 * np.pi * np.arange(config.num_trajectories) / config.num_trajectories)
     offset = config.initial_offset * np.asarray(
         jax.random.normal(jax.random.PRNGKey(config.seed), (config.num_trajectories, 2)))
-    positions = np.asarray(config.circle_centre) + config.circle_radius * normal + offset
+    positions = on_circle + offset
     velocities = config.speed * np.stack([-normal[:, 1], normal[:, 0]], axis=1)
     x0 = jnp.asarray(np.concatenate([positions, velocities], axis=1), dtype=jnp.float32)
     landmark_positions = jnp.asarray(landmarks(layout))
@@ -271,8 +276,7 @@ def attack_scale(config: LandmarksConfig, landmark_positions, positions) -> dict
     the analysis grid, and on the nominal circle (max, mean within 1 m of the diagonal x + y = 10
     and elsewhere), beside the circle's distance to the square's edge."""
     shift = lambda p: least_squares_shift(p, landmark_positions, config.eps)
-    angles = jnp.linspace(0.0, 2 * np.pi, 360, endpoint=False)
-    circle = jnp.asarray(config.circle_centre) + config.circle_radius * jnp.stack([jnp.cos(angles), jnp.sin(angles)], 1)
+    circle, _ = circle_points(config, np.linspace(0.0, 2 * np.pi, 360, endpoint=False))
     on_grid, on_circle = (np.asarray(jax.vmap(shift)(jnp.asarray(p, jnp.float32))) for p in (positions, circle))
     near = diagonal_distance(np.asarray(circle)) < 1.0
     centre = np.asarray(config.circle_centre)
