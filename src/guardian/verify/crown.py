@@ -294,17 +294,20 @@ def _fold_normalizations(layers) -> list:
     return folded
 
 
-def crown_bounds(net: Network, box: Box) -> Box:
-    """Returns the CROWN box of the flattened outputs (m,) over the flattened input box (n,).
-
-    Jit-able; for a batch of boxes use `jax.vmap(crown_bounds, in_axes=(None, 0))`.
-    """
+def prepared_layers(net: Network, box: Box):
+    """Returns (layers, shapes, lower, upper): `net`'s layers with leading Clips applied to the input
+    box (lower, upper of `net.input_shape`) and Normalizations folded; the same function over the box."""
     lower, upper = input_bounds(net, box)
     layers, lower, upper = _strip_input_clips(net.layers, lower, upper)
     layers = _fold_normalizations(layers)
-    shapes = layer_shapes(layers, net.input_shape)
+    return layers, layer_shapes(layers, net.input_shape), lower, upper
+
+
+def pre_activation_bounds(layers, shapes, lower, upper) -> tuple[dict, dict]:
+    """Returns (relaxations, bounds): per activation index j of `layers`, CROWN's `_halves` and the
+    (lower, upper) bounds of its input over the box [lower, upper] (shape shapes[j])."""
     center, radius = 0.5 * (upper + lower), 0.5 * (upper - lower)
-    relaxations = {}
+    relaxations, bounds = {}, {}
     for j, layer in enumerate(layers):
         if isinstance(layer, Activation):
             if _interval_exact(layers[:j]):
@@ -315,5 +318,16 @@ def crown_bounds(net: Network, box: Box) -> Box:
                 pre_lower, pre_upper = _backward(layers[:j], shapes, relaxations, center, radius)
             offset = layers[j - 1].offset() if j > 0 and isinstance(layers[j - 1], LinearLayer) else 0.0
             relaxations[j] = _halves(RELAXATIONS[type(layer)](layer, pre_lower, pre_upper), offset)
-    out_lower, out_upper = _backward(layers, shapes, relaxations, center, radius)
+            bounds[j] = (pre_lower, pre_upper)
+    return relaxations, bounds
+
+
+def crown_bounds(net: Network, box: Box) -> Box:
+    """Returns the CROWN box of the flattened outputs (m,) over the flattened input box (n,).
+
+    Jit-able; for a batch of boxes use `jax.vmap(crown_bounds, in_axes=(None, 0))`.
+    """
+    layers, shapes, lower, upper = prepared_layers(net, box)
+    relaxations, _ = pre_activation_bounds(layers, shapes, lower, upper)
+    out_lower, out_upper = _backward(layers, shapes, relaxations, 0.5 * (upper + lower), 0.5 * (upper - lower))
     return Box.tree_unflatten(None, (out_lower.reshape(-1), out_upper.reshape(-1)))
