@@ -10,6 +10,7 @@ import hashlib
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -36,15 +37,24 @@ def config_key(config: dict) -> str:
 def cached_value_function(
     name: str, config: dict, build: Callable[[], ValueFunction], directory: str | Path | None = None
 ) -> tuple[ValueFunction, bool]:
-    """Returns (V, was_cached): loaded from the cache when `config` matches, else built and stored."""
+    """Returns (V, was_cached): loaded from the cache when `config` matches, else built and stored.
+
+    The stored V keeps the metadata `build` gave it (e.g. the solve report and the invariance
+    certificate) plus `build_seconds`; an entry without metadata predates it and is rebuilt.
+    """
     path = cache_dir(directory) / "value_functions" / f"{name}-{config_key(config)}.npz"
     if path.exists():
         try:
-            return ValueFunction.load(path, expected_config=config), True
+            value_fn = ValueFunction.load(path, expected_config=config)
+            if value_fn.metadata:
+                return value_fn, True
         except ValueError:
-            path.unlink()  # corrupt or stale: rebuild below
+            pass
+        path.unlink()  # corrupt, stale or without metadata: rebuild below
+    start = time.perf_counter()
     value_fn = build()
-    value_fn = ValueFunction(value_fn.grid, value_fn.values, config)
+    metadata = {**value_fn.metadata, "build_seconds": time.perf_counter() - start}
+    value_fn = ValueFunction(value_fn.grid, value_fn.values, config, metadata)
     value_fn.save(path)
     return value_fn, False
 

@@ -1,4 +1,4 @@
-"""The `guardian` command: run the paper's scenarios, inspect configs, manage the artefact cache.
+"""The `guardian` command: run and certify the paper's scenarios, inspect configs, manage the cache.
 
 Each scenario is a module of `guardian.scenarios` with a config dataclass and the functions
 `add_arguments(parser)`, `config_from_args(args, base)` and `run(config, out, cache_dir)`.
@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from guardian.runtime import use_synchronous_dispatch
+from guardian.scenarios.certification import CERTIFIED_SCENARIOS
 
 SCENARIOS = {
     "scalar": "guardian.scenarios.scalar",
@@ -134,6 +135,18 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _certify(args) -> int:
+    from guardian.scenarios.certification import certify_scenario
+    from guardian.scenarios.common import write_json
+    results = certify_scenario(args.scenario, args.cache_dir, args.max_splits)
+    keys = ("certified", "certified_fraction", "cells_uncertified", "cells_checked", "level", "seconds")
+    print(json.dumps(_jsonable({name: {**{k: r[k] for k in keys}, "solve_report": r["solve_report"]}
+                                for name, r in results.items()}), indent=2))
+    path = write_json(Path(args.out) / "certificate.json", {"scenario": args.scenario, "subsystems": results})
+    print(f"wrote {path}")
+    return 0 if all(r["certified"] for r in results.values()) else 1
+
+
 def _audit(args) -> int:
     from guardian import audit
     return audit.main([args.scenario, *args.rest])
@@ -165,6 +178,13 @@ def build_parser() -> argparse.ArgumentParser:
     audit.add_argument("scenario", help="scalar or taxinet")
     audit.add_argument("rest", nargs=argparse.REMAINDER)
     audit.set_defaults(handler=_audit)
+    certify = sub.add_parser("certify", help="check that {V >= 0} of a scenario's value function is robustly "
+                                             "control invariant (exit status 1 where it is not certified)")
+    certify.add_argument("scenario", choices=CERTIFIED_SCENARIOS)
+    certify.add_argument("--max-splits", type=int, default=3, help="bisections of an uncertified cell")
+    certify.add_argument("--out", default="out/certify", help="writes OUT/certificate.json")
+    certify.add_argument("--cache-dir", default=None)
+    certify.set_defaults(handler=_certify)
     bench = sub.add_parser("bench", help="run the benchmark suite")
     bench.add_argument("--out", default="out/bench")
     bench.add_argument("--quick", action="store_true", help="fewer repeats, smaller grids")

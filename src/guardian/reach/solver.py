@@ -48,11 +48,12 @@ def control_lattice(system: ControlAffineSystem, num: int) -> jnp.ndarray:
     return jnp.linspace(system.control_lower, system.control_upper, num)
 
 
-def _successor_boxes(system, nodes, controls):
-    """Returns the enclosures f({x}, u, D) for every node and control, leaves (N, C, n)."""
-    def per_node(x):
-        return jax.vmap(lambda u: system.enclose(Box.tree_unflatten(None, (x, x)), u))(controls)
-    return jax.vmap(per_node)(nodes)
+def successor_boxes(system: ControlAffineSystem, state_boxes: Box, controls: jax.Array) -> Box:
+    """Returns the enclosures f(X, u, D) for every state box X (leaves (N, n)) and control u
+    (shape (C,)), leaves (N, C, n)."""
+    def per_box(lower, upper):
+        return jax.vmap(lambda u: system.enclose(Box.tree_unflatten(None, (lower, upper)), u))(controls)
+    return jax.vmap(per_box)(state_boxes.lower, state_boxes.upper)
 
 
 def solve_discrete(
@@ -61,7 +62,8 @@ def solve_discrete(
     config: SolverConfig = SolverConfig(),
     metadata: dict | None = None,
 ) -> tuple[ValueFunction, SolveReport]:
-    """Returns the fixed point V of the discrete-time DP on `grid` and how the solve went.
+    """Returns the fixed point V of the discrete-time DP on `grid` and how the solve went (the
+    report also in V.metadata["solve_report"]).
 
     Successors that leave the grid take the grid's minimum of c (off the grid is unsafe), so the
     grid should extend past the safe set by at least one step of the dynamics.
@@ -72,7 +74,7 @@ def solve_discrete(
     controls = control_lattice(system, config.num_controls)
     constraint = jax.vmap(system.constraint)(nodes)
     off_grid = jnp.min(constraint)
-    boxes = _successor_boxes(system, nodes, controls)
+    boxes = successor_boxes(system, Box.tree_unflatten(None, (nodes, nodes)), controls)
     # Every successor box fits a window of this many nodes, so the window minimum is exact.
     nodes_spanned = np.ceil(np.max(np.asarray(boxes.width), axis=(0, 1)) / grid.spacing) + 1
     window = int(max(2, nodes_spanned.max()))
@@ -102,4 +104,4 @@ def solve_discrete(
     values, residual, iterations = iterate(terminal, boxes, constraint)
     report = SolveReport(int(iterations), float(residual), bool(residual <= config.tolerance), window)
     meta = {"solver": "discrete_dp", "solver_config": asdict(config), **(metadata or {})}
-    return ValueFunction(grid, values, meta), report
+    return ValueFunction(grid, values, meta, {"solve_report": asdict(report)}), report

@@ -55,6 +55,9 @@ def range_min_table(values):
 class ValueFunction:
     """V on a grid: `values` has shape grid.shape; `config` records what made it (JSON-able).
 
+    `metadata` (JSON-able) records how the making went (the solver's report, the invariance
+    certificate): saved and loaded with V, but not part of its identity (hash, equality, cache key).
+
     `values` must have shape grid.shape and hold no NaN (checked when concrete; ValueError).
     The interpolant is multilinear between nodes. Outside the grid V is OFF_GRID_VALUE (-inf):
     a state without a value is unsafe. `range_minima` is `range_min_table(values)`, built once
@@ -64,6 +67,7 @@ class ValueFunction:
     grid: Grid
     values: jax.Array
     config: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict, compare=False)
     range_minima: jax.Array | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
@@ -82,14 +86,15 @@ class ValueFunction:
         return int(np.prod(np.floor(np.log2(shape)) + 1) * np.prod(shape))
 
     def tree_flatten(self):
-        return (self.values, self.range_minima), (self.grid, json.dumps(self.config, sort_keys=True))
+        return (self.values, self.range_minima), (self.grid, json.dumps(self.config, sort_keys=True),
+                                                  json.dumps(self.metadata, sort_keys=True))
 
     @classmethod
     def tree_unflatten(cls, aux, children):  # no validation: leaves may be tracers or placeholders
-        grid, config = aux
+        grid, config, metadata = aux
         value_fn = object.__new__(cls)
-        for name, value in zip(("grid", "values", "config", "range_minima"),
-                               (grid, children[0], json.loads(config), children[1])):
+        for name, value in zip(("grid", "values", "config", "metadata", "range_minima"),
+                               (grid, children[0], json.loads(config), json.loads(metadata), children[1])):
             object.__setattr__(value_fn, name, value)
         return value_fn
 
@@ -100,6 +105,13 @@ class ValueFunction:
     def hash(self) -> str:
         """Returns the content hash of values, grid and config."""
         return content_hash(np.asarray(self.values), self.grid, self.config)
+
+    def shifted(self, offset: float) -> "ValueFunction":
+        """Returns V + offset on the same grid, its config recording the total offset: for
+        offset = -c its 0-superlevel set is {V >= c} (up to float32 rounding of the values)."""
+        total = float(self.config.get("shifted_by", 0.0)) + float(offset)
+        values = jnp.asarray(self.values) + jnp.asarray(offset, self.values.dtype)
+        return ValueFunction(self.grid, values, {**self.config, "shifted_by": total}, self.metadata)
 
     # ----- evaluation ---------------------------------------------------------------------
     def _interpolate_inside(self, x: jax.Array) -> jax.Array:
@@ -249,6 +261,7 @@ class ValueFunction:
             "format_version": FORMAT_VERSION,
             "grid": self.grid.as_dict(),
             "config": self.config,
+            "metadata": self.metadata,
             "hash": self.hash,
         }
         buffer = io.BytesIO()
@@ -281,7 +294,7 @@ class ValueFunction:
         if expected_config is not None and _canonical(expected_config) != _canonical(header["config"]):
             raise ValueError(f"{path}: made for another system or config:\n  file: "
                              f"{header['config']}\n  expected: {expected_config}")
-        return cls(grid, jnp.asarray(values), header["config"])
+        return cls(grid, jnp.asarray(values), header["config"], header.get("metadata", {}))
 
 
 def _canonical(config: dict) -> str:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import platform
 import time
 from pathlib import Path
@@ -11,6 +12,8 @@ from typing import Callable
 
 import jax
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 def environment() -> dict:
@@ -60,6 +63,23 @@ def write_run_files(out: Path, config, metrics: dict) -> None:
     """Writes out/metrics.json and out/config.json (the config, seed and versions)."""
     write_json(out / "config.json", {"config": config, "environment": environment()})
     write_json(out / "metrics.json", {**metrics, "environment": environment()})
+
+
+def value_function_record(name: str, value_fn) -> dict:
+    """Returns V's solve report and invariance certificate (from its metadata) for metrics.json,
+    logging a warning where the DP did not converge or {V >= 0} is not certified invariant."""
+    solve, certificate = value_fn.metadata.get("solve_report"), value_fn.metadata.get("certificate")
+    if solve is not None and not solve["converged"]:
+        log.warning("%s: the DP did not converge (%d iterations, residual %.3g)", name, solve["iterations"],
+                    solve["residual"])
+    if certificate is None:
+        log.warning("%s: V carries no invariance certificate", name)
+    elif not certificate["certified"]:
+        log.warning("%s: {V >= 0} is NOT certified robustly control invariant: %d of %d cells meeting it "
+                    "have no certifying control (certified fraction %.4f); smallest certified level c: %s",
+                    name, certificate["cells_uncertified"], certificate["cells_checked"],
+                    certificate["certified_fraction"], certificate["level"])
+    return {"solve_report": solve, "certificate": certificate}
 
 
 def assumption_2_counts(decisions) -> dict:

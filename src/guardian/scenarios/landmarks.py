@@ -32,10 +32,10 @@ from guardian.attacks import PGD
 from guardian.bounds import PointBounder
 from guardian.filters import Decision, GuardianFilter, HJFilter, SafetyFilter
 from guardian.range_sensor import condition_number, landmarks, least_squares_shift, ranges, stationary_observation
-from guardian.reach import Grid, SolverConfig, solve_discrete
+from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
 from guardian.reach.invariance import safe_set_mask
-from guardian.scenarios.common import assumption_2_counts, step_latency, write_run_files
+from guardian.scenarios.common import assumption_2_counts, step_latency, value_function_record, write_run_files
 from guardian.scenarios.landmarks_train import TrainingConfig, load_or_train
 from guardian.sets import Box
 from guardian.sim import ClosedLoop, Trajectory
@@ -113,14 +113,15 @@ def make_plant(config: LandmarksConfig) -> DoubleIntegrator:
 
 
 def build_value_functions(config: LandmarksConfig, cache_dir=None) -> tuple[list, list[bool]]:
-    """Returns ([V_x, V_y], [was_cached, ...]): each axis's discrete-time value function."""
+    """Returns ([V_x, V_y], [was_cached, ...]): each axis's discrete-time value function, the solve
+    report and the invariance certificate in its metadata."""
     plant = make_plant(config)
     grid = Grid((config.position_grid_lower, -config.velocity_grid_bound),
                 (config.position_grid_upper, config.velocity_grid_bound), config.grid_nodes)
     solver = SolverConfig(num_controls=config.num_controls, tolerance=config.solver_tolerance)
     value_fns, cached = [], []
     for axis in plant.axes:
-        build = lambda axis=axis: solve_discrete(axis, grid, solver)[0]
+        build = lambda axis=axis: with_certificate(solve_discrete(axis, grid, solver)[0], axis, solver.num_controls)
         value_fn, was_cached = cache.cached_value_function(
             "double_integrator_axis", config.value_function_config(), build, cache_dir)
         value_fns.append(value_fn)
@@ -426,7 +427,8 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
         "panels": panels,
         "layouts": layout_metrics,
         "value_function": {**value_function_metrics(config, value_fns[0]), "cached": cached,
-                           "hash": value_fns[0].hash, "assumption_1": [m.summary() for m in assumptions]},
+                           "hash": value_fns[0].hash, "assumption_1": [m.summary() for m in assumptions],
+                           "axes": [value_function_record(f"landmarks axis {i}", v) for i, v in enumerate(value_fns)]},
         "summary": summary,
     }
     write_run_files(out, dataclasses.asdict(config), metrics)

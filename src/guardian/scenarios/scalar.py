@@ -23,10 +23,10 @@ from guardian import cache
 from guardian.attacks import ConstantBias
 from guardian.bounds import MonotoneBounder, PointBounder
 from guardian.filters import GuardianFilter, HJFilter, PassThrough
-from guardian.reach import Grid, SolverConfig, solve_discrete
+from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
 from guardian.reach.invariance import interval_of, one_step_invariant_mask, safe_set_mask
-from guardian.scenarios.common import assumption_2_counts, step_latency, write_run_files
+from guardian.scenarios.common import assumption_2_counts, step_latency, value_function_record, write_run_files
 from guardian.sim import ClosedLoop, Trajectory
 from guardian.systems.scalar import scalar_system
 
@@ -85,10 +85,12 @@ def reference(config: ScalarConfig, t: jax.Array) -> jax.Array:
 
 
 def build_value_function(config: ScalarConfig, cache_dir=None):
-    """Returns (V, was_cached) for the scalar system on the config's grid (discrete-time DP)."""
+    """Returns (V, was_cached) for the scalar system on the config's grid (discrete-time DP), the
+    solve report and the invariance certificate in V.metadata."""
     system = make_system(config)
     grid = Grid((config.grid_lower,), (config.grid_upper,), (config.grid_nodes,))
-    build = lambda: solve_discrete(system, grid, SolverConfig(num_controls=config.num_controls))[0]
+    solver = SolverConfig(num_controls=config.num_controls)
+    build = lambda: with_certificate(solve_discrete(system, grid, solver)[0], system, solver.num_controls)
     return cache.cached_value_function("scalar", config.value_function_config(), build, cache_dir)
 
 
@@ -246,7 +248,8 @@ def run(config: ScalarConfig, out: Path, cache_dir=None) -> dict:
         "filters": per_filter,
         "state_set_width": bounds_widths(config, trajectories["guardian"]),
         "value_function": {**value_function_metrics(config, value_fn), "cached": cached,
-                           "hash": value_fn.hash, "assumption_1": assumptions.summary()},
+                           "hash": value_fn.hash, "assumption_1": assumptions.summary(),
+                           **value_function_record("scalar", value_fn)},
     }
     plot(config, trajectories, out / "trajectories.png")
     write_run_files(out, dataclasses.asdict(config), metrics)

@@ -30,7 +30,7 @@ import numpy as np
 
 from guardian.filters.cbf import FAULT_CBF_INFEASIBLE, MRCBFFilter, RCBFFilter, RCBFQPFilter
 from guardian.scenarios import scalar
-from guardian.scenarios.common import write_run_files
+from guardian.scenarios.common import value_function_record, write_run_files
 from guardian.scenarios.scalar import ScalarConfig
 from guardian.progress import progress
 
@@ -302,7 +302,8 @@ def run(config: ScalarCBFConfig, out: Path, cache_dir=None) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     value_fn, cached = scalar.build_value_function(config, cache_dir)
-    metrics = {"scenario": "scalar-cbf", "value_function": {"cached": cached, "hash": value_fn.hash}}
+    metrics = {"scenario": "scalar-cbf", "value_function": {"cached": cached, "hash": value_fn.hash,
+                                                            **value_function_record("scalar", value_fn)}}
     if config.sweep_eps:
         sweep = run_sweep(config, value_fn)
         plot_sweep(sweep, out / "sweep.png")
