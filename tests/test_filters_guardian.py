@@ -57,11 +57,37 @@ def test_ties_break_toward_the_nominal_control(guardian):
     assert abs(u_star) <= 0.1
 
 
-def test_off_grid_state_set_is_flagged_and_never_passes_nominal(guardian):
+def test_a_state_set_whose_successors_leave_the_grid_intervenes_and_is_flagged(guardian):
     decision = guardian.step(box(-1.7, -0.8), jnp.float32(-1.0))
     assert int(decision.fault) & FAULT_OFF_GRID
     assert bool(decision.intervened) and np.isneginf(float(decision.phi_nominal))
     assert float(decision.applied_control) > 0.9  # the part of X̄ on the grid asks for a push up
+
+
+def test_a_state_set_partly_off_the_grid_passes_the_nominal_when_every_successor_is_safe():
+    """The off-grid contract: Φ is -inf where the successors' enclosure leaves the grid, not where
+    X̄ does. x⁺ = 0.5 x + 0.1 (u + d) pulls [0.8, 1.3] (the grid ends at 1) inside the grid, where
+    V >= 0: Φ(X̄, u_nominal) >= 0 bounds V of the successor of every state of X̄, so u_nominal is
+    passed with no fault; X̄ = [0.8, 3] has successors past the grid: Φ = -inf, FAULT_OFF_GRID."""
+    from guardian.systems.base import LinearSystem
+
+    system = LinearSystem(sampling_time=0.1, control_lower=-1.0, control_upper=1.0,
+                          disturbance=Box(np.array([-0.01]), np.array([0.01])), A=np.array([[0.5]]),
+                          B=np.array([0.1]), E=np.array([[0.1]]), offset=np.zeros(1),
+                          safe_box=Box(np.array([-2.0]), np.array([2.0])))
+    value_fn, _ = solve_discrete(system, Grid((-1.0,), (1.0,), (41,)))
+    filter_ = GuardianFilter(system, value_fn)
+    partly_off = box(0.8, 1.3)
+    decision = filter_.step(partly_off, jnp.float32(0.2))
+    assert not bool(decision.intervened) and int(decision.fault) == 0
+    assert float(decision.applied_control) == pytest.approx(0.2) and float(decision.phi_nominal) >= 0
+    states = jnp.linspace(0.8, 1.3, 51)[:, None]  # 30 of them off the grid
+    for d in (-0.01, 0.01):
+        successors = jax.vmap(lambda x: system.step(x, 0.2, jnp.array([d])))(states)
+        assert np.all(np.asarray(jax.vmap(value_fn.interpolate)(successors)) >= float(decision.phi_nominal))
+    decision = filter_.step(box(0.8, 3.0), jnp.float32(0.2))
+    assert bool(decision.intervened) and int(decision.fault) == FAULT_OFF_GRID
+    assert np.isneginf(float(decision.phi_nominal))
 
 
 def test_nan_state_set_and_nan_nominal_fall_back(guardian):

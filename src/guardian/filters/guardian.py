@@ -8,11 +8,16 @@ runs over `ValueFunction.safe_hull(X̄)`, the part of X̄ that can hold a state 
 assumes x_t ∈ Ω* (its induction hypothesis), and states of X̄ with V < 0 would make Φ flat in u
 (no control saves them), handing the choice to the tie-break.
 
-Fallbacks (never a crash, never an unchecked u_nominal): an invalid X̄ (NaN, crossed bounds) is
-replaced by the whole grid; where X̄ leaves the grid, Φ = -inf (so u_nominal is never passed) and
-u* is chosen for the safe hull (inside the grid), with ties going to the most conservative
-control; where every successor leaves the grid, u* maximizes the minimum of V over the
-successors' part inside the grid.
+Off the grid: V = -inf there, so Φ(X̄, u) = -inf wherever the enclosure f(X̄, u, D) leaves the
+grid. X̄ itself may reach past the grid: the enclosure still holds the successors of every state of
+X̄, on the grid or not, so Φ(X̄, u_nominal) >= 0 still means V(x_{t+1}) >= 0 for every state of X̄,
+and u_nominal is passed — the normal path, with no fault bit. Where the filter intervenes on an X̄
+that reaches past the grid, the Decision carries FAULT_OFF_GRID and u* is chosen for the safe hull
+(inside the grid), ties going to the most conservative control; where every successor leaves the
+grid, u* maximizes the minimum of V over the successors' part inside the grid.
+
+Other fallbacks (never a crash, never an unchecked u_nominal): an invalid X̄ (NaN, crossed bounds)
+is replaced by the whole grid; a non-finite u_nominal is never passed.
 """
 
 from __future__ import annotations
@@ -92,8 +97,9 @@ class GuardianFilter(SafetyFilter):
         return u_star
 
     def step(self, state_set: Box, u_nominal: jax.Array) -> Decision:
-        """Returns the Decision: u_nominal if Φ(X̄, u_nominal) >= 0, else u* (argmax Φ over the
-        safe hull of X̄, where Assumption 2 is checked given `assumptions`)."""
+        """Returns the Decision: u_nominal if Φ(X̄, u_nominal) >= 0 (also for an X̄ partly off the
+        grid), else u* (argmax Φ over the safe hull of X̄, where Assumption 2 is checked given
+        `assumptions`), with FAULT_OFF_GRID where it intervened on an X̄ that leaves the grid."""
         if state_set.lower.shape != (self.system.state_dim,):
             raise ValueError(f"state_set must have {self.system.state_dim} dimensions, "
                              f"got a box of shape {state_set.lower.shape}")
@@ -124,7 +130,7 @@ class GuardianFilter(SafetyFilter):
         applied, phi_applied, assumption_2 = jax.lax.cond(
             intervene, intervention, lambda: (u_nom, phi_nominal, not_checked))
         fault = (jnp.where(valid, FAULT_NONE, FAULT_INVALID_STATE_SET)
-                 | jnp.where(on_grid, FAULT_NONE, FAULT_OFF_GRID)
+                 | jnp.where(on_grid | ~intervene, FAULT_NONE, FAULT_OFF_GRID)
                  | jnp.where(nominal_ok, FAULT_NONE, FAULT_INVALID_NOMINAL)).astype(jnp.int32)
         return Decision(applied, u_nominal, phi_nominal, phi_applied, intervene, fault, assumption_2)
 
