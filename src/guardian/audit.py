@@ -26,6 +26,10 @@ no intervention (Φ(X̄_t, u_nominal) >= 0, sound) or Assumption 2 held; Theorem
 V(x_{t+1}) >= 0, and a step where that fails is a guarantee failure.
 
 Scenario families: `scalar_problem`, `taxinet_problem`. `run_audit` writes DIR/audit.json.
+
+Planted bugs (`plant_bug`, `--planted-bug`): deliberately unsound copies of GUARDIAN — X̄ shrunk to
+half its width about its centre, the disturbance dropped from the enclosure, V shifted up — on which
+a campaign that can fire reports guarantee failures (the audit still judges by the true X̄, D and V).
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian.filters import ASSUMPTION_HELD
+from guardian.filters import ASSUMPTION_HELD, GuardianFilter
 from guardian.reach.assumptions import AssumptionMaps, assumption_maps
 from guardian.reach.value_function import ValueFunction
 from guardian.scenarios.common import to_jsonable
@@ -292,23 +296,55 @@ def _width_summary(widths, violating) -> dict:
             "first_step_median_violating": median(widths[violating, 0])}
 
 
+# ----- planted bugs --------------------------------------------------------------------------
+PLANTED_BUGS = ("shrunk_state_set", "disturbance_dropped", "value_shifted_up")
+VALUE_SHIFT = 0.05  # "value_shifted_up": the filter's V + this (units of V)
+
+
+@dataclass(frozen=True, eq=False)
+class ShrunkStateSetFilter(GuardianFilter):
+    """A planted bug: GUARDIAN acting on X̄ shrunk to half its width about its centre."""
+
+    def step(self, state_set: Box, u_nominal: jax.Array):
+        quarter = 0.25 * state_set.width
+        return super().step(Box.tree_unflatten(None, (state_set.center - quarter, state_set.center + quarter)),
+                            u_nominal)
+
+
+def plant_bug(safety_filter: GuardianFilter, bug: str) -> GuardianFilter:
+    """Returns a deliberately unsound copy of `safety_filter` with the planted bug `bug`, one of
+    PLANTED_BUGS: X̄ shrunk by half, D replaced by its centre in the enclosure, or V + VALUE_SHIFT."""
+    if bug == "shrunk_state_set":
+        return ShrunkStateSetFilter(**{f.name: getattr(safety_filter, f.name) for f in dataclasses.fields(safety_filter)})
+    if bug == "disturbance_dropped":
+        centre = safety_filter.system.disturbance.center
+        system = dataclasses.replace(safety_filter.system, disturbance=Box(centre, centre))
+        return dataclasses.replace(safety_filter, system=system)
+    if bug == "value_shifted_up":
+        return dataclasses.replace(safety_filter, value_fn=safety_filter.value_fn.shifted(VALUE_SHIFT))
+    raise ValueError(f"plant_bug: bug must be one of {PLANTED_BUGS}, got {bug!r}")
+
+
 # ----- scenario families ---------------------------------------------------------------------
-def scalar_problem(config=None, cache_dir=None, filter_name: str = "guardian") -> AuditProblem:
-    """Returns the scalar scenario's loop around `filter_name` (guardian, hj or none)."""
+def scalar_problem(config=None, cache_dir=None, filter_name: str = "guardian", planted_bug: str | None = None) -> AuditProblem:
+    """Returns the scalar scenario's loop around `filter_name` (guardian, hj or none), with
+    `planted_bug` (one of PLANTED_BUGS) planted in it where given."""
     from guardian.scenarios import scalar
 
     config = scalar.ScalarConfig() if config is None else config
     value_fn, _ = scalar.build_value_function(config, cache_dir)
     system = scalar.make_system(config)
     assumptions = assumption_maps(system, value_fn)
-    loop = scalar.make_loop(config, scalar.make_filters(config, value_fn, assumptions)[filter_name])
+    safety_filter = scalar.make_filters(config, value_fn, assumptions)[filter_name]
+    loop = scalar.make_loop(config, safety_filter if planted_bug is None else plant_bug(safety_filter, planted_bug))
     return AuditProblem(loop, system, value_fn, assumptions, system.disturbance,
                         filter_state=lambda x: x, lift=lambda key, states: states, time_span=config.duration)
 
 
-def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian") -> AuditProblem:
+def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", planted_bug: str | None = None) -> AuditProblem:
     """Returns the runway scenario's loop (3-D plant, (p_y, θ) filter, CROWN X̄ on camera pixels in
-    [0, 1]); initial down-track positions are drawn from [0, 1000] m."""
+    [0, 1]), with `planted_bug` planted in the filter where given; initial down-track positions are
+    drawn from [0, 1000] m."""
     from guardian.scenarios import taxinet
     from guardian.systems.taxi import plant_disturbance_box
 
@@ -318,7 +354,10 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian") 
     bounder = taxinet.make_bounder(config, estimator, calibration)
     system = taxinet.make_system(config)
     assumptions = assumption_maps(system, value_fn)
-    loop = taxinet.make_loop(config, taxinet.make_filters(config, value_fn, assumptions)[filter_name], observe, bounder)
+    safety_filter = taxinet.make_filters(config, value_fn, assumptions)[filter_name]
+    if planted_bug is not None:
+        safety_filter = plant_bug(safety_filter, planted_bug)
+    loop = taxinet.make_loop(config, safety_filter, observe, bounder)
 
     def lift(key, states):
         down_track = jax.random.uniform(key, (states.shape[0], 1), minval=0.0, maxval=1000.0)
@@ -333,14 +372,15 @@ FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 
 
 
 def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | None = None,
-              batch_size: int | None = None, cache_dir=None) -> dict:
-    """Runs the campaign on `scenario` ("scalar" or "taxinet"), writes out/audit.json, returns it."""
+              batch_size: int | None = None, cache_dir=None, planted_bug: str | None = None) -> dict:
+    """Runs the campaign on `scenario` ("scalar" or "taxinet"; GUARDIAN with `planted_bug` where
+    given), writes out/audit.json, returns it."""
     if scenario not in FAMILIES:
         raise ValueError(f"audit: scenario must be one of {sorted(FAMILIES)}, got {scenario!r}")
     build, default_horizon, default_batch = FAMILIES[scenario]
-    problem = build(cache_dir=cache_dir)
+    problem = build(cache_dir=cache_dir, planted_bug=planted_bug)
     horizon = default_horizon if horizon is None else horizon
-    result = {"scenario": scenario, "eps": float(np.max(problem.loop.eps)),
+    result = {"scenario": scenario, "planted_bug": planted_bug, "eps": float(np.max(problem.loop.eps)),
               **campaign(problem, trials, horizon, seed, batch_size or default_batch)}
     if problem.assumptions is not None:
         result["assumption_1"] = problem.assumptions.summary()
@@ -360,10 +400,12 @@ def main(argv=None) -> int:
     parser.add_argument("--horizon", type=int, default=None, help="steps per attempt (scenario default)")
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--planted-bug", choices=PLANTED_BUGS, default=None,
+                        help="audit a deliberately unsound GUARDIAN (the campaign should fire)")
     args = parser.parse_args(argv)
     result = run_audit(args.scenario, args.trials, args.out, args.seed, args.horizon, args.batch_size,
-                       args.cache_dir)
-    keys = ("attempts", "violations", "omega_exits", "guarantee_failures", "interventions",
+                       args.cache_dir, args.planted_bug)
+    keys = ("planted_bug", "attempts", "violations", "omega_exits", "guarantee_failures", "interventions",
             "assumption_2_held_fraction", "seconds")
     print(json.dumps({k: result[k] for k in keys}, indent=2))
     return 0 if result["violations"] == 0 else 1
