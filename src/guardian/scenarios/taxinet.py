@@ -36,9 +36,9 @@ from guardian import cache, nn
 from guardian.attacks import PGD
 from guardian.filters import GuardianFilter, PassThrough
 from guardian.montecarlo import replay_rollouts
-from guardian.reach import Grid, SolverConfig, solve_discrete
+from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
-from guardian.scenarios.common import assumption_2_counts, step_latency, write_run_files
+from guardian.scenarios.common import assumption_2_counts, step_latency, value_function_record, write_run_files
 from guardian.scenarios.taxinet_train import DATA_DIR, TrainingConfig
 from guardian.sensors.runway_camera import CameraConfig, GanCamera, observe as render_observe
 from guardian.sets import Box
@@ -103,6 +103,11 @@ class HeadingInRadians:
 
     bounder: CrownBounder
 
+    @property
+    def method(self) -> str:
+        """Returns the verification method of the wrapped bounder."""
+        return self.bounder.method
+
     def estimate(self, observation):
         return self.bounder.estimate(observation) * DEGREES_TO_RADIANS
 
@@ -140,12 +145,14 @@ def models_dir(config: TaxinetConfig) -> Path:
 
 
 def build_value_function(config: TaxinetConfig, cache_dir=None):
-    """Returns (V, was_cached) on the (p_y, θ) grid of the config (discrete-time DP)."""
+    """Returns (V, was_cached) on the (p_y, θ) grid of the config (discrete-time DP), the solve
+    report and the invariance certificate in V.metadata."""
     grid = Grid((-config.grid_cross_track, -math.pi / 2), (config.grid_cross_track, math.pi / 2),
                 (config.grid_cross_track_nodes, config.grid_heading_nodes))
     solver = SolverConfig(num_controls=config.solver_controls, tolerance=config.solver_tolerance,
                           max_iterations=config.solver_max_iterations)
-    build = lambda: solve_discrete(make_system(config), grid, solver)[0]
+    system = make_system(config)
+    build = lambda: with_certificate(solve_discrete(system, grid, solver)[0], system, solver.num_controls)
     return cache.cached_value_function("taxi", config.value_function_config(), build, cache_dir)
 
 
@@ -419,7 +426,8 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
         "filters": per_filter,
         "attack_reach": attack_reach(config, observe, estimator),
         "value_function": {"cached": cached, "hash": value_fn.hash, "seconds": value_time,
-                           "grid": value_fn.grid.as_dict(), "assumption_1": assumptions.summary()},
+                           "grid": value_fn.grid.as_dict(), "assumption_1": assumptions.summary(),
+                           **value_function_record("taxinet", value_fn)},
         "summary": {name: {k: m[k] for k in ("left_runway", "min_margin_m", "interventions")}
                     | {"monte_carlo_departures": m["monte_carlo"]["departures"],
                        "step_time_median_ms": m["step_time_ms"]["control_step"]["median_ms"]}
