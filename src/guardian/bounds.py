@@ -7,6 +7,7 @@ estimator's calibrated error e_x̂. `guardian.verify.CrownBounder` is the CROWN-
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
@@ -14,12 +15,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian.filters.base import FAULT_INCONSISTENT_STATE_SET, Decision, SafetyFilter, bound_method_code
 from guardian.sets import Box
 from guardian.systems.base import pad_outward
 
 
 class StateBounder(Protocol):
-    """Maps an observation (shape (n_y,)) to an estimate x̂ (n,) and a state set X̄ (a Box)."""
+    """Maps an observation (shape (n_y,)) to an estimate x̂ (n,) and a state set X̄ (a Box); `method`,
+    optional, names how (one of guardian.filters.base.BOUND_METHODS, recorded in each Decision)."""
+
+    method: str
 
     def estimate(self, observation: jax.Array) -> jax.Array:
         """Returns x̂ = L(observation), shape (n,)."""
@@ -59,6 +64,7 @@ class MonotoneBounder:
 
     estimator: Callable[[jax.Array], jax.Array]
     estimator_error: float = 0.0
+    method = "exact"
 
     def estimate(self, observation):
         return self.estimator(jnp.atleast_1d(observation))
@@ -74,6 +80,7 @@ class PointBounder:
     """The bounder of the standard HJ filter: X̄ = {x̂}, no account of ε or estimator error."""
 
     estimator: Callable[[jax.Array], jax.Array]
+    method = "point"
 
     def estimate(self, observation):
         return self.estimator(observation)
@@ -81,3 +88,37 @@ class PointBounder:
     def bounds(self, observation, eps):
         x_hat = self.estimator(observation)
         return Box.tree_unflatten(None, (x_hat, x_hat))
+
+
+def bounded_state_set(bounder: StateBounder, observation, eps, prior: Box | None = None) -> tuple[Box, jax.Array]:
+    """Returns (X̄, inconsistent): bounds(observation, eps) ∩ prior, or the bounds alone (inconsistent
+    True) where the intersection is empty (an assumption failed, e.g. the error bound was exceeded)."""
+    state_set = bounder.bounds(observation, eps)
+    if prior is None:
+        return state_set, jnp.asarray(False)
+    narrowed = state_set.intersect(prior)
+    inconsistent = ~narrowed.is_valid()
+    return Box.tree_unflatten(None, (jnp.where(inconsistent, state_set.lower, narrowed.lower),
+                                     jnp.where(inconsistent, state_set.upper, narrowed.upper))), inconsistent
+
+
+def bounded_decision(safety_filter: SafetyFilter, bounder: StateBounder, observation, eps, u_nominal,
+                     prior: Box | None = None, refined_bounder: StateBounder | None = None) -> tuple[Box, Decision]:
+    """Returns (X̄, Decision): the filter's decision on X̄ = `bounded_state_set`; where it intervenes and
+    `refined_bounder` is given (a tighter method of the same soundness), the decision on the refined X̄.
+
+    The anytime refinement policy: cheap bounds on every step, tight ones only on the steps that
+    would otherwise intervene. The Decision records the method of its X̄ (`bound_method`) and
+    FAULT_INCONSISTENT_STATE_SET where X̄ ∩ prior was empty. Jit-able; under vmap both branches run.
+    """
+    def decide(bounder_):
+        state_set, inconsistent = bounded_state_set(bounder_, observation, eps, prior)
+        decision = safety_filter.step(state_set, u_nominal)
+        fault = decision.fault | jnp.where(inconsistent, FAULT_INCONSISTENT_STATE_SET, 0).astype(decision.fault.dtype)
+        return state_set, dataclasses.replace(decision, fault=fault,
+                                              bound_method=jnp.int32(bound_method_code(getattr(bounder_, "method", ""))))
+
+    state_set, decision = decide(bounder)
+    if refined_bounder is None:
+        return state_set, decision
+    return jax.lax.cond(decision.intervened, lambda: decide(refined_bounder), lambda: (state_set, decision))

@@ -11,6 +11,7 @@ set (the whole grid), with the fault recorded in the Decision.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 
@@ -18,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian.bounds import StateBounder
+from guardian.bounds import StateBounder, bounded_decision
 from guardian.filters.base import (FAULT_BOUNDER_ERROR, FAULT_INVALID_OBSERVATION, Decision,
                                    SafetyFilter)
 from guardian.filters.guardian import GuardianFilter
@@ -41,13 +42,16 @@ class Guardian:
     """GUARDIAN around a state bounder: `step(observation, u_nominal) -> Decision`.
 
     `safety_filter` is usually a GuardianFilter; `eps` the attack budget (scalar or per input);
-    `observation_dim` the estimator's input size n_y (checked at every step).
+    `observation_dim` the estimator's input size n_y (checked at every step); `refined_bounder`,
+    optional, a tighter bounder (e.g. `bounder.with_method("bab")`) used only on the steps that
+    would intervene (`guardian.bounds.bounded_decision`).
     """
 
     safety_filter: SafetyFilter
     bounder: StateBounder
     eps: float | np.ndarray
     observation_dim: int
+    refined_bounder: StateBounder | None = None
     _step: object = field(init=False, repr=False)
     _fallback: object = field(init=False, repr=False)
 
@@ -59,7 +63,8 @@ class Guardian:
             raise ValueError(f"eps must be a scalar or shape ({self.observation_dim},), got {eps.shape}")
 
         def step(observation, u_nominal):
-            return self.safety_filter.step(self.bounder.bounds(observation, self.eps), u_nominal)
+            return bounded_decision(self.safety_filter, self.bounder, observation, self.eps, u_nominal,
+                                    refined_bounder=self.refined_bounder)[1]
 
         self._step = jax.jit(step)
         self._fallback = jax.jit(self._widest_set_step)
@@ -74,8 +79,7 @@ class Guardian:
 
     def _faulted(self, u_nominal, code: int) -> Decision:
         decision = self._fallback(jnp.float32(u_nominal))
-        return Decision(decision.applied_control, decision.nominal_control, decision.phi_nominal,
-                        decision.phi_applied, jnp.asarray(True), decision.fault | code)
+        return dataclasses.replace(decision, intervened=jnp.asarray(True), fault=decision.fault | code)
 
     def step(self, observation, u_nominal) -> Decision:
         """Returns the Decision for one received observation (shape (n_y,)) and nominal control."""

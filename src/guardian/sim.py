@@ -20,8 +20,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from guardian.bounds import StateBounder
-from guardian.filters.base import FAULT_INCONSISTENT_STATE_SET, Decision, SafetyFilter
+from guardian.bounds import StateBounder, bounded_decision
+from guardian.filters.base import Decision, SafetyFilter, bound_method_code
 from guardian.sets import Box
 
 
@@ -46,7 +46,8 @@ class ClosedLoop:
     `observe(x, key) -> y`; `attack` has init/perturb (see guardian.attacks);
     `nominal(x_hat, t) -> u`; `dynamics(x, u, d) -> x⁺`; `disturbance(key) -> d`;
     `sampling_time` (s) converts step index to time t = k·Ts; `predict(X̄, u) -> Box`, optional,
-    encloses the filter state's successors (e.g. `system.enclose`) and makes X̄ recursive.
+    encloses the filter state's successors (e.g. `system.enclose`) and makes X̄ recursive;
+    `refined_bounder`, optional, gives the tighter X̄ of the steps that would intervene.
     """
 
     observe: Callable[[jax.Array, jax.Array], jax.Array]
@@ -59,6 +60,7 @@ class ClosedLoop:
     eps: float | jax.Array
     sampling_time: float
     predict: Callable[[Box, jax.Array], Box] | None = None
+    refined_bounder: StateBounder | None = None
 
     @property
     def recursive(self) -> bool:
@@ -69,22 +71,18 @@ class ClosedLoop:
         """Returns (x̂, X̄, Decision) for one received observation: the runtime filter's work.
 
         `prior` (a box holding the true filter state, e.g. the prediction of the previous X̄) is
-        intersected with the bounds when the loop is `recursive`; None means no prior.
+        intersected with the bounds when the loop is `recursive`; None means no prior. With
+        `refined_bounder`, a step that would intervene is decided again on its bounds (`bounded_decision`).
         """
         x_hat = self.bounder.estimate(perturbed_observation)
-        inconsistent = jnp.asarray(False)
-        if self.filter.uses_state_set:
-            state_set = self.bounder.bounds(perturbed_observation, self.eps)
-            if self.recursive and prior is not None:
-                narrowed = state_set.intersect(prior)
-                inconsistent = ~narrowed.is_valid()
-                state_set = Box.tree_unflatten(None, (jnp.where(inconsistent, state_set.lower, narrowed.lower),
-                                                      jnp.where(inconsistent, state_set.upper, narrowed.upper)))
-        else:
+        u_nominal = self.nominal(x_hat, t)
+        if not self.filter.uses_state_set:
             state_set = Box.tree_unflatten(None, (x_hat, x_hat))
-        decision = self.filter.step(state_set, self.nominal(x_hat, t))
-        fault = decision.fault | jnp.where(inconsistent, FAULT_INCONSISTENT_STATE_SET, 0).astype(decision.fault.dtype)
-        return x_hat, state_set, dataclasses.replace(decision, fault=fault)
+            decision = self.filter.step(state_set, u_nominal)
+            return x_hat, state_set, dataclasses.replace(decision, bound_method=jnp.int32(bound_method_code("point")))
+        state_set, decision = bounded_decision(self.filter, self.bounder, perturbed_observation, self.eps, u_nominal,
+                                               prior if self.recursive else None, self.refined_bounder)
+        return x_hat, state_set, decision
 
     def prediction(self, state_set: Box, decision: Decision) -> Box:
         """Returns the prior of the next step: predict(X̄, u) when recursive, else the whole space."""

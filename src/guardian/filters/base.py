@@ -37,6 +37,16 @@ ASSUMPTION_FAILED = 0
 ASSUMPTION_HELD = 1
 
 
+# Decision.bound_method: index into BOUND_METHODS of the method that produced the step's X̄ (-1: not recorded)
+BOUND_METHODS = ("point", "exact", "ibp", "crown", "alpha-crown", "bab")
+BOUND_METHOD_NOT_RECORDED = -1
+
+
+def bound_method_code(name: str) -> int:
+    """Returns the Decision.bound_method code of a state bounder's method name (-1 for an unknown name)."""
+    return BOUND_METHODS.index(name) if name in BOUND_METHODS else BOUND_METHOD_NOT_RECORDED
+
+
 def fault_names(code: int) -> list[str]:
     """Returns the names of the fault bits set in `code`."""
     return [name for bit, name in FAULT_NAMES.items() if int(code) & bit]
@@ -50,7 +60,9 @@ class Decision:
     `phi_nominal` = Φ(X̄, u_nominal), `phi_applied` = Φ(X̄, applied_control); NaN where the
     filter does not evaluate Φ (the pass-through). `fault` holds FAULT_* bits. `assumption_2` is
     ASSUMPTION_HELD / ASSUMPTION_FAILED where the filter checked Assumption 2 at X̄ (at an
-    intervention, given assumption maps), else ASSUMPTION_NOT_CHECKED.
+    intervention, given assumption maps), else ASSUMPTION_NOT_CHECKED. `bound_method` indexes
+    BOUND_METHODS: the verification method whose X̄ the decision was made on (set by the loop;
+    -1 where the filter was called directly).
     """
 
     applied_control: jax.Array
@@ -60,6 +72,7 @@ class Decision:
     intervened: jax.Array
     fault: jax.Array
     assumption_2: jax.Array = field(default_factory=lambda: np.int32(ASSUMPTION_NOT_CHECKED))
+    bound_method: jax.Array = field(default_factory=lambda: np.int32(BOUND_METHOD_NOT_RECORDED))
 
 
 class SafetyFilter:

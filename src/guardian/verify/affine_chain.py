@@ -16,6 +16,7 @@ returns a lower bound of objective · output over the box that is valid on the s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -116,15 +117,24 @@ def initial_slopes(chain: AffineChain, rows: int) -> tuple:
         for act, lo, hi in zip(chain.activations, chain.pre_lower, chain.pre_upper))
 
 
+class Backward(NamedTuple):
+    """A backward pass's lower bounds (r,), the box point minimizing each final linear bound (r, n), the
+    coefficients of each h_k = σ_k(z_k) (r, n_k) and those of the input (r, n)."""
+
+    bound: jax.Array
+    minimizer: jax.Array
+    coefficients: list
+    input_coefficients: jax.Array
+
+
 def backward(chain: AffineChain, objective, pre_lower, pre_upper, lower_slopes=None, splits=None, betas=None,
-             depth: int | None = None):
-    """Returns (bound (r,), minimizer (r, n), coefficients): lower bounds of objective (r, n_out) · z over the box.
+             depth: int | None = None) -> Backward:
+    """Returns the `Backward` of lower bounds of objective (r, n_out) · z over the chain's input box.
 
     z is the chain's output, or z_{depth-1} when `depth` blocks are used (intermediate bounds).
     pre_lower/pre_upper are the bounds of z_k used for the relaxations; lower_slopes per activation
     (r, n_k) or None (CROWN's); splits (n_k,) in {-1, 0, +1} with betas (r, n_k) >= 0 add the
-    Lagrangian term -β s z_k (valid on the subdomain where s z_k >= 0). `minimizer` minimizes the
-    final linear bound over the box; coefficients[k] (r, n_k) multiply h_k = σ_k(z_k).
+    Lagrangian term -β s z_k (valid on the subdomain where s z_k >= 0).
     """
     depth = len(chain.weights) if depth is None else depth
     coeffs, const = objective @ chain.weights[depth - 1], objective @ chain.biases[depth - 1]
@@ -144,8 +154,7 @@ def backward(chain: AffineChain, objective, pre_lower, pre_upper, lower_slopes=N
     center = 0.5 * (chain.input_upper + chain.input_lower)
     radius = 0.5 * (chain.input_upper - chain.input_lower)
     bound = const + coeffs @ center - jnp.abs(coeffs) @ radius
-    minimizer = center - radius * jnp.sign(coeffs)
-    return bound, minimizer, coefficients
+    return Backward(bound, center - radius * jnp.sign(coeffs), coefficients, coeffs)
 
 
 def objective_rows(size: int) -> jax.Array:

@@ -17,35 +17,37 @@ import jax.numpy as jnp
 import optax
 
 from guardian.sets import Box
-from guardian.verify.affine_chain import AffineChain, backward, initial_slopes, lower_network, objective_rows, rows_to_box
+from guardian.verify.affine_chain import AffineChain, Backward, backward, initial_slopes, lower_network, objective_rows, rows_to_box
 
 ITERATIONS, LEARNING_RATE = 20, 0.2
 DECAY = 0.1  # the step size falls from learning_rate to DECAY × learning_rate over the iterations
 
 
 def optimize_slopes(chain: AffineChain, objective, pre_lower, pre_upper, slopes, iterations: int,
-                    learning_rate: float, splits=None, betas=None):
-    """Returns (best bound (r,), its slopes, its betas, its minimizer (r, n), its coefficients): projected
-    Adam ascent on the `backward` bound over the slopes (and the betas, kept >= 0, when given)."""
-    params = (slopes, betas)
+                    learning_rate: float, splits=None, betas=None) -> tuple[Backward, tuple, tuple | None]:
+    """Returns (the best `Backward` per objective row, its slopes, its betas): projected Adam ascent on the
+    `backward` bound (r,) over the slopes (and the betas, kept >= 0, when given).
+
+    The betas are optimized in units of the largest |coefficient| of their layer at the start (the
+    scale of a useful multiplier), so that one step size serves objectives of any magnitude.
+    """
+    start = backward(chain, objective, pre_lower, pre_upper, slopes, splits, betas)
+    scales = None if betas is None else tuple(
+        jnp.max(jnp.abs(c), axis=-1, keepdims=True) + 1e-6 for c in start.coefficients)
 
     def bounds(params):
-        slopes_, betas_ = params
+        slopes_, scaled_betas = params
+        betas_ = None if betas is None else tuple(b * s for b, s in zip(scaled_betas, scales))
         return backward(chain, objective, pre_lower, pre_upper, slopes_, splits, betas_)
 
     def loss(params):
-        bound, minimizer, coefficients = bounds(params)
-        return -jnp.sum(bound), (bound, minimizer, coefficients)
-
-    optimizer = optax.adam(optax.exponential_decay(learning_rate, iterations, DECAY))
-    best = (bounds(params), params)
+        result = bounds(params)
+        return -jnp.sum(result.bound), result
 
     def keep_best(best, candidate, params):
-        (best_bound, *best_rest), best_params = best
-        bound, *rest = candidate
-        better = bound > best_bound
+        better = candidate.bound > best[0].bound
         pick = lambda new, old: jnp.where(better.reshape(better.shape + (1,) * (new.ndim - 1)), new, old)
-        return jax.tree_util.tree_map(pick, ((bound, *rest), params), ((best_bound, *best_rest), best_params))
+        return jax.tree_util.tree_map(pick, (candidate, params), best)
 
     def step(_, state):
         params, opt_state, best = state
@@ -57,10 +59,11 @@ def optimize_slopes(chain: AffineChain, objective, pre_lower, pre_upper, slopes,
         betas_ = None if betas_ is None else tuple(jnp.maximum(b, 0.0) for b in betas_)
         return (slopes_, betas_), opt_state, best
 
-    params, _, best = jax.lax.fori_loop(0, iterations, step, (params, optimizer.init(params), best))
-    best = keep_best(best, bounds(params), params)
-    (bound, minimizer, coefficients), (slopes, betas) = best
-    return bound, slopes, betas, minimizer, coefficients
+    optimizer = optax.adam(optax.exponential_decay(learning_rate, iterations, DECAY))
+    params = (slopes, None if betas is None else tuple(b / s for b, s in zip(betas, scales)))
+    params, _, best = jax.lax.fori_loop(0, iterations, step, (params, optimizer.init(params), (start, params)))
+    result, (slopes, scaled_betas) = keep_best(best, bounds(params), params)
+    return result, slopes, None if betas is None else tuple(b * s for b, s in zip(scaled_betas, scales))
 
 
 def alpha_crown_bounds(net, box: Box, iterations: int = ITERATIONS, learning_rate: float = LEARNING_RATE) -> Box:
@@ -68,6 +71,6 @@ def alpha_crown_bounds(net, box: Box, iterations: int = ITERATIONS, learning_rat
     chain = lower_network(net, box)
     size = chain.crown.lower.shape[0]
     objective = objective_rows(size)
-    bound, *_ = optimize_slopes(chain, objective, chain.pre_lower, chain.pre_upper,
-                                initial_slopes(chain, 2 * size), iterations, learning_rate)
-    return rows_to_box(bound, size).intersect(chain.crown)
+    result, _, _ = optimize_slopes(chain, objective, chain.pre_lower, chain.pre_upper,
+                                   initial_slopes(chain, 2 * size), iterations, learning_rate)
+    return rows_to_box(result.bound, size).intersect(chain.crown)

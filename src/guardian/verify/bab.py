@@ -1,38 +1,53 @@
-"""Branch-and-bound over ReLU splits (β-CROWN style): anytime sound bounds, the exact range with enough budget.
+"""Branch-and-bound over ReLU splits and input splits (β-CROWN style): anytime sound bounds, exact in the limit.
 
 Each of the 2m objectives (every output's minimum and maximum) runs its own search, vmapped. A
-subdomain is the input box with some unstable ReLU-type neurons fixed: active (z >= 0, s = +1) or
-inactive (z <= 0, s = -1). It is bounded by α-β-CROWN (`affine_chain.backward` with the split
-neurons linear and the Lagrangian term -β s z, α and β >= 0 optimized by projected Adam, warm-
-started from the parent), after its intermediate bounds are recomputed by CROWN under the splits
-and intersected with the parent's (an empty intersection proves the subdomain empty: bound +inf).
+subdomain is a sub-box of the input box with some unstable ReLU-type neurons fixed: active
+(z >= 0, s = +1) or inactive (z <= 0, s = -1). It is bounded by α-β-CROWN (`affine_chain.backward`
+with the split neurons linear and the Lagrangian term -β s z, α and β >= 0 optimized by projected
+Adam, warm-started from the parent), after its intermediate bounds are recomputed under the splits
+(interval arithmetic for the first layer, CROWN after) and intersected with the root's; an empty
+intersection proves the subdomain empty (bound +inf).
 
-Each round takes the `batch` subdomains with the lowest bounds, splits each on the unsplit unstable
-neuron with the largest |coefficient| · u(-l)/(u - l) (the height of its triangle relaxation,
-weighted as in BaBSR's intercept score), bounds both children in one vmapped call (a child keeps
-its parent's bound where that is higher: it holds on every part of the parent) and drops every
-subdomain whose bound is not below the best output value found so far (the objective at the
-minimizer of each subdomain's linear bound, a point of the box). A subdomain with no unstable
-neuron left is re-optimized instead of split. The bound returned is min(open subdomains' bounds,
-best value found): sound after any number of rounds, and the exact minimum once the open
-subdomains' bounds reach the best value. The budget is `rounds` × `batch` (static), so results
-are deterministic; jit-able and vmappable.
+Each round takes the `batch` subdomains with the lowest bounds and splits each in two:
+- on the unsplit unstable neuron with the largest |coefficient| · u(-l)/(u - l) (the height of its
+  triangle relaxation, weighted as in BaBSR's intercept score), while one is left and the split that
+  made the subdomain raised its bound;
+- else (every neuron stable or split: the network is affine on the subdomain, whose exact minimum
+  is the LP that the β multipliers solve) on the input coordinate with the largest (|coefficient| +
+  the coefficients' mean) × width / the root box's width, at its midpoint: smaller boxes prove more
+  split patterns empty and stabilize neurons, and on a box where the network is affine the bound is
+  exact. With at most INPUT_SPLIT_DIMENSIONS inputs, a subdomain whose ReLU split did not raise its
+  bound (its multipliers are not found yet) is split by input next (in high dimension input splits
+  gain little). Children of input splits are optimized with step sizes cycling through 1, DECAY and
+  DECAY² times the first (coarse steps move the multipliers far, fine ones settle them), since their
+  problem is mostly their parent's.
+Both children are bounded in one vmapped call; a child keeps its parent's bound where that is
+higher (it holds on every part of the parent). Every subdomain whose bound is not below the best
+output value found so far (the objective at the minimizer of each subdomain's linear bound, a
+point of the box) is dropped. The bound returned is min(open subdomains' bounds, best value
+found): sound after any number of rounds, the exact minimum once they meet. The budget is
+`rounds` × `batch` (static), so results are deterministic; jit-able and vmappable.
 
-Complete for networks whose activations are all ReLU-type (ReLU, LeakyReLU); other activations
-keep CROWN's relaxation and are never split (sound, not complete).
+Neurons of other activations (sigmoid, tanh, clip) keep CROWN's relaxation and are never split;
+input splitting still converges for them as the boxes shrink, only slower.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
+from guardian.nn.network import Dense
 from guardian.sets import Box
 from guardian.verify.affine_chain import (RELU_TYPES, AffineChain, backward, initial_slopes, lower_network, objective_rows,
                                           rows_to_box)
-from guardian.verify.alpha_crown import LEARNING_RATE, optimize_slopes
+from guardian.verify.alpha_crown import DECAY, LEARNING_RATE, optimize_slopes
+from guardian.verify.ibp import interval_step
 
 ROUNDS, BATCH, ITERATIONS, ROOT_ITERATIONS = 8, 8, 10, 20
+INPUT_SPLIT_DIMENSIONS = 8  # up to this many inputs, a stalled ReLU split is followed by an input split
 
 
 def _split_layers(chain: AffineChain, flat: jax.Array) -> list:
@@ -42,15 +57,22 @@ def _split_layers(chain: AffineChain, flat: jax.Array) -> list:
     return [flat[..., offsets[k]:offsets[k + 1]] for k in range(len(sizes))]
 
 
+def _flat(chain: AffineChain, pieces) -> jax.Array:
+    """Returns the vector over all neurons (N,) from per-activation pieces (1, n_k) (None: zeros)."""
+    return jnp.concatenate([jnp.zeros_like(lo) if p is None else p[0] for p, lo in zip(pieces, chain.pre_lower)])
+
+
 def subdomain_bounds(chain: AffineChain, splits: list) -> tuple[list, list, jax.Array]:
-    """Returns (lower, upper, empty): the bounds of each z_k (n_k,) on the subdomain with split signs
-    `splits` (CROWN under the splits, intersected with the chain's), and whether they prove it empty."""
+    """Returns (lower, upper, empty): the bounds of each z_k (n_k,) on the subdomain of the chain's input
+    box with split signs `splits`, intersected with the chain's, and whether they prove it empty."""
     lows, highs, empty = [], [], jnp.asarray(False)
     for k, (lower, upper) in enumerate(zip(chain.pre_lower, chain.pre_upper)):
-        if k > 0:
-            bound, _, _ = backward(chain, objective_rows(lower.shape[0]), lows, highs, depth=k + 1)
-            tight = rows_to_box(bound, lower.shape[0])
-            lower, upper = jnp.maximum(lower, tight.lower), jnp.minimum(upper, tight.upper)
+        if k == 0:
+            first = interval_step(Dense(chain.weights[0], chain.biases[0]), chain.input_lower, chain.input_upper)
+        else:
+            bound = backward(chain, objective_rows(lower.shape[0]), lows, highs, depth=k + 1).bound
+            first = (bound[:lower.shape[0]], -bound[lower.shape[0]:])
+        lower, upper = jnp.maximum(lower, first[0]), jnp.minimum(upper, first[1])
         lower = jnp.where(splits[k] > 0, jnp.maximum(lower, 0.0), lower)
         upper = jnp.where(splits[k] < 0, jnp.minimum(upper, 0.0), upper)
         empty = empty | jnp.any(lower > upper)
@@ -59,34 +81,54 @@ def subdomain_bounds(chain: AffineChain, splits: list) -> tuple[list, list, jax.
     return lows, highs, empty
 
 
-def _branch_scores(chain: AffineChain, lows, highs, splits, coefficients) -> jax.Array:
-    """Returns the branching score of every neuron (N,): |coefficient| · u(-l)/(u - l) for unsplit unstable
-    ReLU-type neurons, 0 elsewhere."""
+def _branch(chain: AffineChain, lows, highs, splits, result, root_width) -> tuple[jax.Array, jax.Array]:
+    """Returns (neuron, coordinate): the unsplit unstable neuron with the largest intercept score (-1 if
+    none), and N + the input coordinate with the largest (|input coefficient| + their mean) × width / root width."""
     scores = []
-    for activation, lower, upper, split, coeffs in zip(chain.activations, lows, highs, splits, coefficients):
+    for activation, lower, upper, split, coeffs in zip(chain.activations, lows, highs, splits, result.coefficients):
         unstable = (lower < 0) & (upper > 0) & (split == 0) & isinstance(activation, RELU_TYPES)
         height = upper * -lower / jnp.where(unstable, upper - lower, 1.0)
         scores.append(jnp.where(unstable, jnp.abs(coeffs[0]) * height, 0.0))
-    return jnp.concatenate(scores)
+    scores = jnp.concatenate(scores)
+    coefficients = jnp.abs(result.input_coefficients[0])
+    input_scores = (coefficients + jnp.mean(coefficients)) * (chain.input_upper - chain.input_lower) / root_width
+    return jnp.where(jnp.max(scores) > 0, jnp.argmax(scores), -1), scores.shape[0] + jnp.argmax(input_scores)
 
 
-def bound_subdomain(chain: AffineChain, objective, splits_flat, slopes_flat, betas_flat, iterations: int,
-                    learning_rate: float):
-    """Returns (bound, slopes (N,), betas (N,), branch neuron or -1, value found) for one objective (m,)
-    on the subdomain `splits_flat` (N,); bound is +inf for a subdomain proved empty."""
+def bound_subdomain(chain: AffineChain, objective, lower, upper, splits_flat, slopes_flat, betas_flat,
+                    iterations: int, learning_rate):
+    """Returns (bound, slopes (N,), betas (N,), neuron, coordinate, value found) for one objective (m,) on the
+    subdomain of the input box [lower, upper] (n,) with split signs `splits_flat` (N,); bound +inf if it
+    is empty; neuron and coordinate are the `_branch` choices."""
+    root_width = jnp.maximum(chain.input_upper - chain.input_lower, 1e-30)
+    chain = dataclasses.replace(chain, input_lower=lower, input_upper=upper)
     splits = _split_layers(chain, splits_flat)
     lows, highs, empty = subdomain_bounds(chain, splits)
     slopes = tuple(None if not isinstance(act, RELU_TYPES) else s[None]
                    for act, s in zip(chain.activations, _split_layers(chain, slopes_flat)))
     betas = tuple(b[None] for b in _split_layers(chain, betas_flat))
-    bound, slopes, betas, minimizer, coefficients = optimize_slopes(
-        chain, objective[None], lows, highs, slopes, iterations, learning_rate, splits, betas)
-    scores = _branch_scores(chain, lows, highs, splits, coefficients)
-    branch = jnp.where(jnp.max(scores) > 0, jnp.argmax(scores), -1)
-    flat = lambda pieces: jnp.concatenate([jnp.zeros_like(lo) if p is None else p[0]
-                                           for p, lo in zip(pieces, chain.pre_lower)])
-    return (jnp.where(empty, jnp.inf, bound[0]), flat(slopes), flat(betas), branch,
-            objective @ chain(minimizer[0]))
+    result, slopes, betas = optimize_slopes(chain, objective[None], lows, highs, slopes, iterations, learning_rate,
+                                            splits, betas)
+    return (jnp.where(empty, jnp.inf, result.bound[0]), _flat(chain, slopes), _flat(chain, betas),
+            *_branch(chain, lows, highs, splits, result, root_width), objective @ chain(result.minimizer[0]))
+
+
+def _children(pool, chosen, num_neurons: int):
+    """Returns the two children of each chosen subdomain: (lower, upper, splits, slopes, betas, rates), each (2B, ...)."""
+    branch = pool["branch"][chosen]
+    at_neuron = jax.nn.one_hot(branch, num_neurons, dtype=jnp.float32)  # zero for an input split
+    dimension = jax.nn.one_hot(branch - num_neurons, pool["lower"].shape[1], dtype=bool)
+    lower, upper = pool["lower"][chosen], pool["upper"][chosen]
+    middle = 0.5 * (lower + upper)
+    splits = pool["splits"][chosen]
+    decayed = DECAY * pool["rate"][chosen]
+    rate = jnp.where((branch < num_neurons) | (decayed < DECAY ** 2.5), 1.0, decayed)
+    return (jnp.concatenate([lower, jnp.where(dimension, middle, lower)]),
+            jnp.concatenate([jnp.where(dimension, middle, upper), upper]),
+            jnp.concatenate([splits + at_neuron, splits - at_neuron]),
+            jnp.tile(pool["slopes"][chosen], (2, 1)),
+            jnp.tile(pool["betas"][chosen] * (1.0 - at_neuron), (2, 1)),
+            jnp.tile(rate, 2))
 
 
 def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int, iterations: int,
@@ -94,47 +136,38 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
     """Returns (lower bound, best value found) of min over the box of objective (m,) · output."""
     num = sum(lo.shape[0] for lo in chain.pre_lower)
     size = 1 + max(rounds, 1) * batch  # top_k needs at least `batch` slots
-    root_slopes = jnp.concatenate([jnp.zeros_like(lo) if s is None else s[0]
-                                   for s, lo in zip(initial_slopes(chain, 1), chain.pre_lower)])
     zeros = jnp.zeros((num,), jnp.float32)
-    bound, slopes, betas, branch, found = bound_subdomain(chain, objective, zeros, root_slopes, zeros,
-                                                          root_iterations, learning_rate)
+    root = bound_subdomain(chain, objective, chain.input_lower, chain.input_upper, zeros,
+                           _flat(chain, initial_slopes(chain, 1)), zeros, root_iterations, learning_rate)
+    fields = ("bound", "slopes", "betas", "branch", "coordinate", "found")
+    root = root[:3] + (jnp.where(root[3] < 0, root[4], root[3]),) + root[4:]
     pool = {
-        "splits": jnp.zeros((size, num), jnp.float32).at[0].set(0.0),
-        "slopes": jnp.zeros((size, num), jnp.float32).at[0].set(slopes),
-        "betas": jnp.zeros((size, num), jnp.float32).at[0].set(betas),
-        "bound": jnp.full((size,), jnp.inf).at[0].set(bound),
-        "branch": jnp.full((size,), -1, jnp.int32).at[0].set(branch),
+        "lower": jnp.tile(chain.input_lower, (size, 1)), "upper": jnp.tile(chain.input_upper, (size, 1)),
+        "splits": jnp.zeros((size, num), jnp.float32), "rate": jnp.ones((size,), jnp.float32),
+        **{name: jnp.full((size,) + jnp.shape(value), jnp.inf if name == "bound" else 0, jnp.asarray(value).dtype
+                          ).at[0].set(value) for name, value in zip(fields, root)},
     }
-    bound_children = jax.vmap(lambda s, a, b: bound_subdomain(chain, objective, s, a, b, iterations, learning_rate))
+    bound_children = jax.vmap(lambda lo, hi, s, a, b, rate: bound_subdomain(chain, objective, lo, hi, s, a, b,
+                                                                             iterations, learning_rate * rate))
 
     def one_round(r, state):
         pool, best = state
         open_bounds = jnp.where(pool["bound"] < best, pool["bound"], jnp.inf)
         _, chosen = jax.lax.top_k(-open_bounds, batch)
-        valid = jnp.isfinite(open_bounds[chosen])
-        neuron = pool["branch"][chosen]
-        splits = pool["splits"][chosen]
-        at_neuron = jax.nn.one_hot(neuron, num, dtype=jnp.float32)  # all zero where neuron = -1 (re-optimize)
-        children = jnp.concatenate([splits + at_neuron, splits - at_neuron])
-        slopes = jnp.tile(pool["slopes"][chosen], (2, 1))
-        betas = jnp.tile(pool["betas"][chosen] * (1.0 - at_neuron), (2, 1))
-        bounds, new_slopes, new_betas, branches, found = bound_children(children, slopes, betas)
-        bounds = jnp.maximum(bounds, jnp.tile(pool["bound"][chosen], 2))  # the parent's bound holds on its children
-        keep = jnp.concatenate([valid, valid & (neuron >= 0)])
-        best = jnp.minimum(best, jnp.min(jnp.where(keep, found, jnp.inf)))
-        slots = jnp.concatenate([chosen, 1 + r * batch + jnp.arange(batch)])
-        slots = jnp.where(keep, slots, size)  # out of range: dropped
-        pool = {
-            "splits": pool["splits"].at[slots].set(children, mode="drop"),
-            "slopes": pool["slopes"].at[slots].set(new_slopes, mode="drop"),
-            "betas": pool["betas"].at[slots].set(new_betas, mode="drop"),
-            "bound": pool["bound"].at[slots].set(bounds, mode="drop"),
-            "branch": pool["branch"].at[slots].set(branches, mode="drop"),
-        }
-        return pool, best
+        keep = jnp.tile(jnp.isfinite(open_bounds[chosen]), 2)
+        lower, upper, splits, slopes, betas, rates = _children(pool, chosen, num)
+        results = dict(zip(fields, bound_children(lower, upper, splits, slopes, betas, rates)))
+        inherited = jnp.tile(pool["bound"][chosen], 2)
+        stalled = results["bound"] <= inherited  # the split did not help: its multipliers are not found yet
+        by_input = (results["branch"] < 0) | (stalled & (lower.shape[1] <= INPUT_SPLIT_DIMENSIONS))
+        results["branch"] = jnp.where(by_input, results["coordinate"], results["branch"])
+        results["bound"] = jnp.maximum(results["bound"], inherited)
+        best = jnp.minimum(best, jnp.min(jnp.where(keep, results["found"], jnp.inf)))
+        slots = jnp.where(keep, jnp.concatenate([chosen, 1 + r * batch + jnp.arange(batch)]), size)  # size: dropped
+        new = {"lower": lower, "upper": upper, "splits": splits, "rate": rates, **results}
+        return {name: pool[name].at[slots].set(new[name], mode="drop") for name in pool}, best
 
-    pool, best = jax.lax.fori_loop(0, rounds, one_round, (pool, found))
+    pool, best = jax.lax.fori_loop(0, rounds, one_round, (pool, root[-1]))
     open_bounds = jnp.where(pool["bound"] < best, pool["bound"], jnp.inf)
     return jnp.minimum(jnp.min(open_bounds), best), best
 

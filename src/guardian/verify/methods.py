@@ -1,0 +1,33 @@
+"""One entry point for every verification method: `output_bounds(net, box, method, **budget)`.
+
+| method | module | what it returns | per-step use |
+| --- | --- | --- | --- |
+| "ibp" | `ibp` | interval bounds, layer by layer | yes (loosest, fastest) |
+| "crown" | `crown` | backward linear bounds (the paper's) | yes (the default) |
+| "alpha-crown" | `alpha_crown` | CROWN with optimized ReLU slopes, within CROWN's box | yes |
+| "bab" | `bab` | branch-and-bound over ReLU splits: anytime, exact with enough budget | yes, with a small budget |
+| "milp" | `milp` | the exact range by a mixed-integer program (HiGHS) | no: offline reference, not jit-able |
+
+All return a Box of the flattened outputs over the flattened input box and are sound; the budget
+keywords are those of the method's function (`iterations`, `rounds`, `batch`, `time_limit`, ...).
+"""
+
+from __future__ import annotations
+
+from guardian.sets import Box
+from guardian.verify.alpha_crown import alpha_crown_bounds
+from guardian.verify.bab import bab_bounds
+from guardian.verify.crown import crown_bounds
+from guardian.verify.ibp import ibp_bounds
+from guardian.verify.milp import milp_bounds
+
+METHODS = {"ibp": ibp_bounds, "crown": crown_bounds, "alpha-crown": alpha_crown_bounds, "bab": bab_bounds,
+           "milp": milp_bounds}
+JITTABLE_METHODS = ("ibp", "crown", "alpha-crown", "bab")
+
+
+def output_bounds(net, box: Box, method: str = "crown", **budget) -> Box:
+    """Returns the `method` box of the flattened outputs (m,) of `net` over the flattened input box (n,)."""
+    if method not in METHODS:
+        raise ValueError(f"output_bounds: method must be one of {sorted(METHODS)}, got {method!r}")
+    return METHODS[method](net, box, **budget)
