@@ -121,4 +121,4 @@ def bounded_decision(safety_filter: SafetyFilter, bounder: StateBounder, observa
     state_set, decision = decide(bounder)
     if refined_bounder is None:
         return state_set, decision
-    return jax.lax.cond(decision.intervened, lambda: decide(refined_bounder), lambda: (state_set, decision))
+    return jax.lax.cond(jnp.any(decision.intervened), lambda: decide(refined_bounder), lambda: (state_set, decision))

@@ -109,3 +109,58 @@ def step_latency(fn: Callable, *args, repeats: int = 200) -> dict:
     times = call_times(fn, *args, repeats=repeats)
     return {"median_ms": float(np.median(times) * 1e3), "p99_ms": float(np.percentile(times, 99) * 1e3),
             "repeats": repeats}
+
+
+def refine_budget(method: str | None, rounds: int, batch: int) -> dict:
+    """Returns the budget keywords of a refinement method: rounds and batch for "bab", none otherwise."""
+    return {"rounds": rounds, "batch": batch} if method == "bab" else {}
+
+
+def bound_method_counts(decisions) -> dict:
+    """Returns how many of a run's Decisions were made on the X̄ of each verification method."""
+    from guardian.filters.base import BOUND_METHODS
+
+    codes = np.asarray(decisions.bound_method).reshape(-1)
+    return {name: int(np.sum(codes == k)) for k, name in enumerate(BOUND_METHODS) if np.any(codes == k)}
+
+
+def state_set_widths(state_sets, names: tuple[str, ...], scales=None) -> dict:
+    """Returns the median and 95th-percentile width of X̄ per dimension over a run's state sets (T, n),
+    each width multiplied by `scales` (n,) (e.g. radians to degrees)."""
+    widths = np.asarray(state_sets.upper) - np.asarray(state_sets.lower)
+    widths = widths.reshape(-1, widths.shape[-1]) * (1.0 if scales is None else np.asarray(scales))
+    return {name: {"median": float(np.median(widths[:, i])), "p95": float(np.percentile(widths[:, i], 95))}
+            for i, name in enumerate(names)}
+
+
+def latency_by_outcome(control_step: Callable, observations, repeats: int = 20) -> dict:
+    """Returns median and p99 time (ms) of the jitted `control_step(y, t)` over a run's received observations
+    (T, n_y), split by whether the step intervened: passing steps keep CROWN's cost, intervening ones add
+    the u* search and any refinement."""
+    step = jax.jit(control_step)
+    times = {"passing": [], "intervening": []}
+    for y in observations:
+        decision = jax.block_until_ready(step(y, 0.0))[2]
+        times["intervening" if bool(decision.intervened) else "passing"].extend(
+            call_times(step, y, 0.0, repeats=repeats, warmup=0))
+    return {outcome: {"median_ms": float(np.median(t) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3),
+                      "steps": len(t) // repeats} for outcome, t in times.items() if t}
+
+
+def add_bound_arguments(parser, config_class) -> None:
+    """Adds --bound-method, --refine and --refine-rounds/--refine-batch (the X̄ verification options)."""
+    from guardian.verify import JITTABLE_METHODS
+
+    parser.add_argument("--bound-method", choices=JITTABLE_METHODS, default=None,
+                        help=f"verification method of X̄ on every step (default: the config's, {config_class.bound_method})")
+    parser.add_argument("--refine", choices=[m for m in JITTABLE_METHODS if m not in ("ibp", "crown")], default=None,
+                        help="tighten X̄ with this method on the steps that would intervene (default: the config's)")
+    parser.add_argument("--refine-rounds", type=int, default=None, help="bab refinement: rounds per output bound")
+    parser.add_argument("--refine-batch", type=int, default=None, help="bab refinement: subdomains per round")
+
+
+def bound_options(args, base) -> dict:
+    """Returns the config fields set by `add_bound_arguments`' options (the base's where not given)."""
+    given = {"bound_method": args.bound_method, "refine_method": args.refine, "refine_rounds": args.refine_rounds,
+             "refine_batch": args.refine_batch}
+    return {name: getattr(base, name) if value is None else value for name, value in given.items()}

@@ -35,7 +35,9 @@ from guardian.range_sensor import condition_number, landmarks, least_squares_shi
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
 from guardian.reach.invariance import safe_set_mask
-from guardian.scenarios.common import assumption_2_counts, step_latency, value_function_record, write_run_files
+from guardian.scenarios.common import (add_bound_arguments, assumption_2_counts, bound_method_counts, bound_options,
+                                      refine_budget, state_set_widths, step_latency, value_function_record,
+                                      write_run_files)
 from guardian.scenarios.landmarks_train import TrainingConfig, load_or_train
 from guardian.sets import Box
 from guardian.sim import ClosedLoop, Trajectory
@@ -79,6 +81,10 @@ class LandmarksConfig:
     solver_tolerance: float = 1e-4
     analysis_nodes: int = 40  # positions per axis of the κ / vol(X̄) grid (cell centres)
     estimator_seed: int = 0
+    bound_method: str = "crown"  # verification method of X̄ on every step (guardian.verify.JITTABLE_METHODS)
+    refine_method: str | None = None  # tighter method for the steps that would intervene ("alpha-crown", "bab")
+    refine_rounds: int = 4  # "bab" budget per output bound: rounds × batch subdomains
+    refine_batch: int = 8
     latency_repeats: int = 300
     seed: int = 0
 
@@ -203,8 +209,22 @@ def make_attack(config: LandmarksConfig, estimator) -> PGD:
                warm_start=True, observation_lower=0.0)
 
 
+def make_bounder(config: LandmarksConfig, net, metadata: dict) -> CrownBounder:
+    """Returns the `bound_method` bounder of the estimator `net`, inflated by its calibrated error."""
+    return CrownBounder(net, np.asarray(metadata["calibration"]["error"], dtype=np.float32), config.bound_method)
+
+
+def make_refined_bounder(config: LandmarksConfig, bounder: CrownBounder) -> CrownBounder | None:
+    """Returns the `refine_method` bounder of the steps that would intervene, or None without refinement."""
+    if config.refine_method is None:
+        return None
+    return bounder.with_method(config.refine_method,
+                               **refine_budget(config.refine_method, config.refine_rounds, config.refine_batch))
+
+
 def make_loop(config: LandmarksConfig, layout: str, safety_filter: AxisFilters, bounder: CrownBounder) -> ClosedLoop:
-    """Returns the closed loop on the history-augmented plant state for one layout and filter."""
+    """Returns the closed loop on the history-augmented plant state for one layout and filter (GUARDIAN
+    with the config's refinement policy)."""
     plant = make_plant(config)
     landmark_positions = jnp.asarray(landmarks(layout))
     estimator = bounder.estimate
@@ -218,6 +238,7 @@ def make_loop(config: LandmarksConfig, layout: str, safety_filter: AxisFilters, 
         disturbance=plant.sample_disturbance,
         eps=config.eps,
         sampling_time=config.sampling_time,
+        refined_bounder=make_refined_bounder(config, bounder) if safety_filter.uses_state_set else None,
     )
 
 
@@ -327,6 +348,8 @@ def panel_metrics(config: LandmarksConfig, loop: ClosedLoop, trajectories: Traje
         "steps_with_intervention": int(np.any(intervened, axis=-1).sum()),
         "faults": int(np.sum(np.asarray(trajectories.decisions.fault) != 0)),
         "state_in_state_set_fraction": float(contained.mean()),
+        "state_set_width": state_set_widths(sets, ("p_x_m", "p_y_m", "v_x_m_per_s", "v_y_m_per_s")),
+        "bound_methods": bound_method_counts(trajectories.decisions),
         "step_time_ms": latency["median_ms"],
         "step_time_p99_ms": latency["p99_ms"],
     }
@@ -401,7 +424,7 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
     panels, layout_metrics, trajectories, maps = {}, {}, {}, {}
     for layout in config.layouts:
         net, metadata, source = load_or_train(config.training_config(layout), cache_dir)
-        bounder = CrownBounder(net, np.asarray(metadata["calibration"]["error"], dtype=np.float32))
+        bounder = make_bounder(config, net, metadata)
         maps[layout] = vulnerability_maps(config, layout, bounder)
         layout_metrics[layout] = {
             "estimator": {"source": source, "calibration": metadata["calibration"], "test": metadata["test"],
@@ -443,6 +466,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eps", type=float, default=None, help="attack budget ε (m)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="small setting for smoke tests")
+    add_bound_arguments(parser, LandmarksConfig)
 
 
 def config_from_args(args: argparse.Namespace, base: LandmarksConfig = LandmarksConfig()) -> LandmarksConfig:
@@ -459,4 +483,4 @@ def config_from_args(args: argparse.Namespace, base: LandmarksConfig = Landmarks
         changes["eps"] = args.eps
     if args.seed is not None:
         changes["seed"] = args.seed
-    return dataclasses.replace(config, **changes)
+    return dataclasses.replace(config, **changes, **bound_options(args, config))
