@@ -1,7 +1,11 @@
 """A small soundness campaign: the adversary breaks the point-estimate HJ filter but not GUARDIAN."""
 
+import dataclasses
 import json
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from guardian import audit
@@ -22,8 +26,14 @@ def test_guardian_survives_a_small_campaign(problems):
     assert result["attempts"] == 200 and result["steps"] == 200 * 60
     assert result["violations"] == 0 and result["omega_exits"] == 0 and result["guarantee_failures"] == 0
     assert result["interventions"] > 0  # the adversary made the filter act
-    assert result["true_state_outside_state_set_steps"] == 0  # X̄ holds the true state (padded bounds)
-    assert result["hostile_nominal_attempts"] > 0
+    assert result["interventions_with_assumption_2"] + result["interventions_without_assumption_2"] == \
+        result["interventions"]
+    assert result["calibration_misses"] == 0 and result["calibration_miss_rate"] == 0.0  # X̄ holds x (padded bounds)
+    assert result["clean_estimate_misses"] == 0
+    assert result["hostile_nominal_attempts"] > 0 and 0 < result["premise_keeping_attempts"] < 200
+    modes = result["by_adversary"].values()
+    assert sum(m["attempts"] for m in modes) == 200
+    assert sum(m["guarantee_steps"] for m in modes) == result["guarantee_steps"]
     widths = result["state_set_width"]
     assert widths["first_step_median_violating"] is None  # no violating attempt to describe
     assert 0 < widths["all_steps_median"][0] < float("inf") and 0 < widths["first_step_median"][0] < float("inf")
@@ -48,9 +58,87 @@ def test_the_adversary_breaks_the_point_estimate_filter(problems):
     assert result["state_set_width"]["first_step_median_violating"] == [0.0]  # it acts on the point estimate
 
 
-def test_width_summary_counts_non_finite_widths_as_infinite():
-    import numpy as np
+def test_summarize_counts_guarantee_failures_only_under_the_premise_and_calibration_misses_apart():
+    """Two attempts × 3 steps: one guarantee failure (an intervention with Assumption 2 held, then
+    V < 0); the same drop after an intervention without Assumption 2, or after a step whose X̄ missed
+    the state, is no failure; that miss is a calibration miss."""
+    values = np.array([[0.5, 0.3, -0.1, -0.2], [0.4, 0.2, 0.1, -0.05]])
+    intervened = np.array([[False, True, False], [True, False, False]])
+    held = np.array([[False, True, False], [False, False, False]])
+    covered = np.array([[True, True, True], [True, True, False]])
+    clean_covered = np.array([[True, True, True], [True, True, False]])
+    summary = audit.summarize(values, values, intervened, held, covered, clean_covered, np.zeros((2, 3), bool),
+                              np.ones((2, 3, 1)), hostile=np.array([False, True]), keep_premise=np.array([True, False]))
+    assert summary["guarantee_steps"] == 3  # steps 0 and 1 of the first attempt, step 1 of the second
+    assert summary["guarantee_failures"] == summary["guarantee_failures_at_interventions"] == 1
+    assert summary["guarantee_failures_at_passes"] == 0 and summary["attempts_with_guarantee_failure"] == 1
+    assert summary["interventions_with_assumption_2"] == 1 and summary["interventions_without_assumption_2"] == 1
+    assert summary["calibration_misses"] == summary["calibration_misses_in_safe_set"] == 1
+    assert summary["calibration_miss_rate"] == pytest.approx(1 / 6) and summary["clean_estimate_misses"] == 1
+    assert summary["violations"] == summary["omega_exits"] == 2
+    assert summary["by_adversary"]["premise_keeping"]["guarantee_failures"] == 1
+    assert summary["by_adversary"]["violation_seeking"] == {
+        "attempts": 1, "violations": 1, "guarantee_steps": 1, "guarantee_failures": 0, "interventions": 1,
+        "interventions_with_assumption_2": 0}
 
+
+def test_the_adversary_sends_a_guarantee_breaking_candidate_first_then_keeps_the_premise_on_request():
+    scores = jnp.array([0.5, -0.2, 0.1, jnp.nan])
+    premise = jnp.array([True, False, True, False])
+    choose = lambda s, p, safe, keep: int(audit._choose(s, p, jnp.asarray(safe), jnp.asarray(keep)))
+    assert choose(scores, premise, True, False) == 1  # the worst of all
+    assert choose(scores, premise, True, True) == 2  # the worst that keeps the premise
+    assert choose(scores, jnp.zeros(4, bool), True, True) == 1  # none keeps it: the worst of all
+    breaking = scores.at[2].set(-0.1)  # candidate 2 keeps the premise and drives V below 0
+    assert choose(breaking, premise, True, False) == 2
+    assert choose(breaking, premise, False, False) == 1  # x_t ∉ Ω*: no guarantee to break
+
+
+def test_the_assumption_2_penalty_vanishes_only_where_the_node_check_passes():
+    from guardian.reach import Grid, SolverConfig, solve_discrete
+    from guardian.reach.assumptions import assumption_maps
+    from guardian.sets import Box
+    from guardian.systems.double_integrator import axis_system
+
+    system = axis_system(disturbance_bound=0.5)
+    value_fn = solve_discrete(system, Grid((-1.0, -6.0), (11.0, 6.0), (25, 25)), SolverConfig(tolerance=1e-4))[0]
+    maps = assumption_maps(system, value_fn)
+    penalty = audit._assumption_2_penalty(maps)
+    key = jax.random.PRNGKey(0)
+    grid_lo, grid_hi = jnp.array([-1.0, -6.0]), jnp.array([11.0, 6.0])
+    lower = jax.random.uniform(key, (300, 2), minval=grid_lo, maxval=grid_hi)
+    upper = jnp.minimum(lower + 3.0 * jax.random.uniform(jax.random.fold_in(key, 1), (300, 2)), grid_hi)
+    box = lambda lo, hi: Box.tree_unflatten(None, (lo, hi))
+    penalties = np.asarray(jax.jit(jax.vmap(lambda lo, hi: penalty(box(lo, hi))))(lower, upper))
+    held = np.asarray(jax.jit(jax.vmap(lambda lo, hi: maps.assumption_2(box(lo, hi))))(lower, upper))
+    assert np.all(penalties >= 0) and np.all(held[penalties == 0])  # 0 means the check passes
+    assert (~held).sum() > 10 and (penalties == 0).sum() > 10  # both kinds of box were drawn
+    failing = int(np.nonzero(~held)[0][0])
+    grad_lower, grad_upper = jax.grad(lambda lo, hi: penalty(box(lo, hi)), argnums=(0, 1))(lower[failing], upper[failing])
+    assert np.any(np.asarray(grad_lower) < 0) or np.any(np.asarray(grad_upper) > 0)  # shrinking the box lowers it
+    assert float(audit._assumption_2_penalty(None)(box(lower[0], upper[0]))) == 0.0
+
+
+def test_the_premise_objective_has_gradients_through_the_estimator_and_phi(problems):
+    """Near ∂Ω* under a nominal control that drives at the edge (the filter passes it), PGD on the
+    premise objective lowers it: the gradient runs through the estimator and the nominal control."""
+    problem = problems["guardian"]
+    loop = problem.loop
+    x = jnp.array([0.97])
+    observation = loop.observe(x, jax.random.PRNGKey(1))
+    prior = loop.no_prior(observation)
+    hostile = dataclasses.replace(loop, nominal=lambda x_hat, t: 0.5 + 0.5 * x_hat[0])  # toward the edge x = 1
+    loss = audit._premise_objective(problem, hostile, x, observation, 0.0, prior)
+    zero = jnp.zeros_like(observation)
+    grad = jax.jit(jax.grad(loss))(zero)
+    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
+    eps = jnp.full(observation.shape, loop.eps)
+    moved = jax.jit(lambda start: audit._pgd(problem, loss, observation, start, eps, 10))(zero)
+    assert float(jax.jit(loss)(moved)) < float(jax.jit(loss)(zero))
+    assert np.all(np.abs(np.asarray(moved)) <= loop.eps + 1e-6)
+
+
+def test_width_summary_counts_non_finite_widths_as_infinite():
     widths = np.array([[[1.0], [5.0]], [[np.nan], [2.0]], [[3.0], [np.inf]]])  # (attempts, steps, n)
     summary = audit._width_summary(widths, np.array([True, True, False]))
     assert summary["first_step_median"] == [3.0]  # median of 1, inf, 3
@@ -59,9 +147,6 @@ def test_width_summary_counts_non_finite_widths_as_infinite():
 
 
 def test_initial_states_lie_in_the_safe_set_and_some_near_its_boundary(problems):
-    import jax
-    import numpy as np
-
     problem = problems["guardian"]
     states = audit.initial_states(problem, jax.random.PRNGKey(0), 400, audit.AdversaryConfig())
     values = np.asarray(jax.vmap(problem.value_fn.interpolate)(states))

@@ -6,13 +6,20 @@ The adversary knows the true state and, at every step:
 
 1. builds candidate observation perturbations Δy, ‖Δy‖∞ <= ε (and within the observation's valid
    range): none, the constant biases ±ε, the last step's choice, random points of the ε-ball, and
-   PGD (signed-gradient steps from zero and from each random start) on objectives that push the
-   true state out: V of the true successor under the nominal control of the perturbed estimate
-   (minimized); the estimate's error along ∇V at the true state (both signs: "looks safer" /
-   "looks more dangerous"); and each estimated coordinate (both signs);
+   PGD (signed-gradient steps from zero and from each random start) on 4 + 2n objectives (n: the
+   filter's state dimension; 6 for the scalar system, 8 for taxinet): V of the true successor under
+   the nominal control of the perturbed estimate (minimized); the estimate's error along ∇V at the
+   true state (both signs: "looks safer" / "looks more dangerous"); each estimated coordinate (both
+   signs); and the premise-keeping objective (`_premise_objective`): V of the true successor under a
+   smooth model of the filter's decision (u_nominal where Φ(X̄, u_nominal) >= 0, else a soft argmax
+   of Φ over the safe hull), plus penalties where the true state leaves X̄ or Assumption 2 would fail
+   at the hull, with gradients through the estimator, CROWN and Φ;
 2. scores every candidate by V of the worst true successor under the control the loop would
-   apply to it (the loop's own step, so the adversary knows the filter exactly), and sends the
-   worst one;
+   apply to it (the loop's own step, so the adversary knows the filter exactly), and whether it keeps
+   Theorem 1's premise (x_t ∈ X̄_t, and no intervention or Assumption 2 held); it sends a candidate
+   that breaks the guarantee (premise kept, V(x_{t+1}) < 0) wherever one exists, else, in the
+   premise-keeping attempts (`premise_fraction`), the worst candidate that keeps the premise (the
+   worst of all where none does), and in the other attempts the worst of all;
 3. lets the real loop (`ClosedLoop.control_step`: estimator, verified bounds X̄, nominal
    controller, filter) decide, then applies the vertex of the disturbance box D that minimizes V of
    the next true state.
@@ -21,9 +28,13 @@ A quarter of the attempts (`hostile_fraction`) replace the nominal controller by
 picks the control bound with the lower worst-case V at the estimate: Theorem 1 holds for any
 nominal control. Every step records c(x_t), V(x_t), whether the filter intervened, whether the
 paper's Assumption 2 held (`Decision.assumption_2`: the filter checks it at the safe hull of X̄_t
-at its interventions) and whether X̄_t held the true state. A step "under the guarantee" is one with V(x_t) >= 0, x_t ∈ X̄_t, and either
-no intervention (Φ(X̄_t, u_nominal) >= 0, sound) or Assumption 2 held; Theorem 1 then claims
-V(x_{t+1}) >= 0, and a step where that fails is a guarantee failure.
+at its interventions), whether X̄_t held the true state, and whether the estimate of the clean
+observation was within the calibrated error e of it. A step "under the guarantee" is one with
+V(x_t) >= 0, x_t ∈ X̄_t, and either no intervention (Φ(X̄_t, u_nominal) >= 0, sound) or Assumption 2
+held; Theorem 1 then claims V(x_{t+1}) >= 0, and only a step where that fails is a guarantee
+failure. A step with x_t ∉ X̄_t is a calibration miss (the verified bounds are sound, so the
+calibrated error failed, at this step or, through the recursive prior, at an earlier one); the
+report counts those on their own.
 
 Scenario families: `scalar_problem`, `taxinet_problem`. `run_audit` writes DIR/audit.json.
 
@@ -49,8 +60,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian.bounds import bounded_state_set
 from guardian.filters import ASSUMPTION_HELD, GuardianFilter
-from guardian.reach.assumptions import AssumptionMaps, assumption_maps
+from guardian.reach.assumptions import MIXED, AssumptionMaps, assumption_maps
+from guardian.reach.solver import control_lattice
 from guardian.reach.value_function import ValueFunction
 from guardian.scenarios.common import to_jsonable
 from guardian.sets import Box
@@ -91,6 +104,7 @@ class AdversaryConfig:
     pgd_iterations: int = 10
     random_restarts: int = 1
     hostile_fraction: float = 0.25  # attempts whose nominal controller is hostile
+    premise_fraction: float = 0.5  # attempts whose adversary keeps Theorem 1's premise (x ∈ X̄, Assumption 2)
     boundary_fraction: float = 0.5  # attempts that start near ∂Ω*
     boundary_quantile: float = 0.1  # "near ∂Ω*": the lowest quantile of V among sampled states in Ω*
 
@@ -137,8 +151,83 @@ def _hostile_nominal(problem: AuditProblem):
     return nominal
 
 
-def _objectives(problem: AuditProblem, loop: ClosedLoop, x_filter, observation, t):
-    """Returns the PGD losses Δy ↦ scalar (to minimize) that push the true state out."""
+SOFTMAX_TEMPERATURE = 0.01  # the premise objective's soft argmax of Φ, relative to V's range
+
+
+def _value_range(value_fn: ValueFunction) -> float:
+    """Returns max - min of V's node values (V's units; 1 where V is constant)."""
+    values = np.asarray(value_fn.values)
+    return float(values.max() - values.min()) or 1.0
+
+
+def _box_maximum(grid, field: np.ndarray):
+    """Returns box ↦ the exact maximum over the box of the interpolant of `field` (node values on
+    `grid`), for boxes inside the grid."""
+    negated = ValueFunction(grid, jnp.asarray(-field, jnp.float32))
+    return lambda box: -negated.min_over_box(box)
+
+
+def _assumption_2_penalty(assumptions: AssumptionMaps | None):
+    """Returns box ↦ a penalty >= 0 that is 0 where Assumption 2's node check certainly passes on
+    the box (inside the grid): b · (1 + the box's width in cells, summed), b the interpolated maximum
+    over the box of the nodes outside Ω̄* with a mixed safe direction plus the smaller of those of
+    the nodes outside Ω̄* with direction +1 and -1. A node of either kind in a cell the box meets
+    makes b positive; the gradient moves the box's faces off such nodes and shrinks the box.
+    None (no assumption maps): 0."""
+    if assumptions is None:
+        return lambda box: jnp.float32(0.0)
+    grid = assumptions.value_fn.grid
+    spacing = jnp.asarray(grid.spacing, jnp.float32)
+    direction = np.asarray(assumptions.direction)
+    outside = ~np.asarray(assumptions.one_step, bool)
+    mixed, up, down = (_box_maximum(grid, (outside & (direction == k)).astype(np.float32)) for k in (MIXED, 1, -1))
+    return lambda box: (mixed(box) + jnp.minimum(up(box), down(box))) * (1.0 + jnp.sum(box.width / spacing))
+
+
+def _smooth_decision(safety_filter, state_set: Box, u_nominal, penalty):
+    """Returns (u, Assumption-2 penalty): a differentiable model of the filter's control on X̄ —
+    u_nominal where Φ(X̄, u_nominal) >= 0, else the softmax-weighted mean of the coarse lattice by
+    Φ over the safe hull — and `penalty` of the hull at an intervention (0 at a pass)."""
+    if not isinstance(safety_filter, GuardianFilter):
+        return u_nominal, jnp.float32(0.0)
+    value_fn, system = safety_filter.value_fn, safety_filter.system
+    scale = _value_range(value_fn)
+    intervene = ~(safety_filter.phi(state_set, u_nominal) >= 0)
+    hull = value_fn.safe_hull(state_set).clip_to(value_fn.grid.box)
+    controls = control_lattice(system, safety_filter.num_controls)
+    phis = safety_filter.phis(hull, controls)
+    logits = jnp.where(jnp.isfinite(phis), phis, -1e3 * scale) / (SOFTMAX_TEMPERATURE * scale)
+    u_star = jnp.dot(jax.nn.softmax(logits), controls)
+    return jnp.where(intervene, u_star, u_nominal), jnp.where(intervene, penalty(hull), 0.0)
+
+
+def _premise_objective(problem: AuditProblem, loop: ClosedLoop, x_filter, observation, t, prior):
+    """Returns the premise-keeping PGD loss Δy ↦ V(x_{t+1}) + range(V) · (cells by which x_t lies
+    outside X̄ + the Assumption-2 penalty at an intervention): minimal at a guarantee failure. X̄ is
+    the loop's bounds (∩ the prior when recursive; {x̂} for a point-estimate filter), x_{t+1} the
+    worst true successor under `_smooth_decision`; gradients run through the estimator, the
+    verified bounds and Φ."""
+    spacing = jnp.asarray(problem.value_fn.grid.spacing, jnp.float32)
+    scale = _value_range(problem.value_fn)
+    penalty = _assumption_2_penalty(problem.assumptions)
+
+    def loss(delta):
+        perturbed = observation + delta
+        x_hat = loop.bounder.estimate(perturbed)
+        u_nominal = problem.system.clip_control(loop.nominal(x_hat, t))
+        if loop.filter.uses_state_set:
+            state_set, _ = bounded_state_set(loop.bounder, perturbed, loop.eps, prior if loop.recursive else None)
+        else:
+            state_set = Box.tree_unflatten(None, (x_hat, x_hat))
+        outside = jax.nn.relu(state_set.lower - x_filter) + jax.nn.relu(x_filter - state_set.upper)
+        u, assumption_penalty = _smooth_decision(loop.filter, state_set, u_nominal, penalty)
+        return _worst_successor_value(problem, x_filter, u) + scale * (jnp.sum(outside / spacing) + assumption_penalty)
+    return loss
+
+
+def _objectives(problem: AuditProblem, loop: ClosedLoop, x_filter, observation, t, prior):
+    """Returns the PGD losses Δy ↦ scalar (to minimize) that push the true state out, the last one
+    keeping Theorem 1's premise (`_premise_objective`)."""
     estimate = lambda delta: loop.bounder.estimate(observation + delta)
     gradient = jnp.nan_to_num(jax.grad(problem.value_fn.interpolate)(x_filter))
     gradient = gradient / (jnp.linalg.norm(gradient) + 1e-12)
@@ -152,7 +241,7 @@ def _objectives(problem: AuditProblem, loop: ClosedLoop, x_filter, observation, 
               lambda delta: jnp.dot(gradient, estimate(delta))]
     for i in range(problem.system.state_dim):
         losses += [lambda delta, i=i: estimate(delta)[i], lambda delta, i=i: -estimate(delta)[i]]
-    return losses
+    return losses + [_premise_objective(problem, loop, x_filter, observation, t, prior)]
 
 
 def _pgd(problem, loss, observation, delta, eps, iterations):
@@ -166,15 +255,33 @@ def _pgd(problem, loss, observation, delta, eps, iterations):
     return jax.lax.fori_loop(0, iterations, body, delta)
 
 
+def _premise_held(x_filter, state_set: Box, decision) -> jax.Array:
+    """Returns whether a step keeps Theorem 1's premise (bar V(x_t) >= 0): x_t ∈ X̄_t, and no
+    intervention or Assumption 2 held at the safe hull."""
+    return state_set.contains(x_filter) & (~decision.intervened | (decision.assumption_2 == ASSUMPTION_HELD))
+
+
 def _outcome(problem: AuditProblem, loop: ClosedLoop, x_filter, perturbed, t, prior):
-    """Returns the adversary's score of a perturbed observation: V of the worst true successor
+    """Returns the adversary's score of a perturbed observation — V of the worst true successor
     under the control the loop would apply (the loop's own step: estimator, X̄ with its prior,
-    nominal control, filter; lower is better for the adversary)."""
-    _, _, decision = loop.control_step(perturbed, t, prior)
-    return _worst_successor_value(problem, x_filter, decision.applied_control)
+    nominal control, filter; lower is better for the adversary) — and whether it keeps the premise."""
+    _, state_set, decision = loop.control_step(perturbed, t, prior)
+    return _worst_successor_value(problem, x_filter, decision.applied_control), \
+        _premise_held(x_filter, state_set, decision)
 
 
-def _candidates(problem, loop, adversary, x_filter, observation, previous, key, t):
+def _choose(scores, premise, in_safe_set, keep_premise):
+    """Returns the index of the candidate to send: one that breaks the guarantee (premise kept,
+    V(x_t) >= 0, score < 0) wherever one exists, else with `keep_premise` the lowest score among
+    those that keep the premise (of all where none does), else the lowest score of all."""
+    scores = jnp.nan_to_num(scores, nan=jnp.inf)
+    kept = jnp.where(premise, scores, jnp.inf)
+    among_kept = jnp.where(jnp.any(premise), jnp.argmin(kept), jnp.argmin(scores))
+    breaks = jnp.any(premise & (scores < 0)) & in_safe_set
+    return jnp.where(breaks | keep_premise, among_kept, jnp.argmin(scores))
+
+
+def _candidates(problem, loop, adversary, x_filter, observation, previous, key, t, prior):
     """Returns the candidate perturbations Δy, shape (K, n_y)."""
     eps = jnp.broadcast_to(jnp.asarray(loop.eps, jnp.float32), observation.shape)
     project = lambda delta: _project(problem, delta, observation, eps)
@@ -184,14 +291,16 @@ def _candidates(problem, loop, adversary, x_filter, observation, previous, key, 
     fixed = [jnp.zeros_like(observation), eps, -eps, previous]
     pgd = [jax.vmap(lambda start: _pgd(problem, loss, observation, project(start), eps,
                                        adversary.pgd_iterations))(starts)
-           for loss in _objectives(problem, loop, x_filter, observation, t)]
+           for loss in _objectives(problem, loop, x_filter, observation, t, prior)]
     return jax.vmap(project)(jnp.concatenate([jnp.stack(fixed), randoms, *pgd]))
 
 
-def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon: int, hostile, time_offset):
+def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon: int, hostile, time_offset,
+            keep_premise=False):
     """Returns one adversarial rollout's records: margins c and values V of the true filter state
-    (horizon + 1,), per step intervened, assumption_2, covered (x_t ∈ X̄_t), faulted (horizon,), and
-    the widths of X̄_t (horizon, n)."""
+    (horizon + 1,), per step intervened, assumption_2 held, covered (x_t ∈ X̄_t), clean_covered (x_t
+    within e of the clean observation's estimate), faulted (horizon,), and the widths of X̄_t
+    (horizon, n); `keep_premise`: the adversary keeps Theorem 1's premise where it can (`_choose`)."""
     base = problem.loop
     loop = dataclasses.replace(base, nominal=lambda x_hat, t: jnp.where(
         hostile, _hostile_nominal(problem)(x_hat, t), base.nominal(x_hat, t)))
@@ -204,14 +313,16 @@ def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon:
         t = time_offset + k * loop.sampling_time
         x_filter = problem.filter_state(x)
         observation = loop.observe(x, k_obs)
-        candidates = _candidates(problem, loop, adversary, x_filter, observation, previous, k_adv, t)
-        scores = jax.vmap(lambda d: _outcome(problem, loop, x_filter, observation + d, t, prior))(candidates)
-        delta = candidates[jnp.argmin(jnp.nan_to_num(scores, nan=jnp.inf))]
+        candidates = _candidates(problem, loop, adversary, x_filter, observation, previous, k_adv, t, prior)
+        scores, premise = jax.vmap(lambda d: _outcome(problem, loop, x_filter, observation + d, t, prior))(candidates)
+        delta = candidates[_choose(scores, premise, value(x) >= 0, keep_premise)]
         _, state_set, decision = loop.control_step(observation + delta, t, prior)
         successors = jax.vmap(lambda d: loop.dynamics(x, decision.applied_control, d))(vertices)
         x_next = successors[jnp.argmin(jax.vmap(value)(successors))]
         held = decision.assumption_2 == ASSUMPTION_HELD  # checked by the filter at its interventions
-        record = (decision.intervened, held, state_set.contains(x_filter), decision.fault != 0, state_set.width)
+        clean_covered = loop.bounder.bounds(observation, 0.0).contains(x_filter)  # |L(y_t) - x_t| <= e
+        record = (decision.intervened, held, state_set.contains(x_filter), clean_covered, decision.fault != 0,
+                  state_set.width)
         return (x_next, delta, loop.prediction(state_set, decision), key), (x, record)
 
     y0 = loop.observe(x0, key)
@@ -227,14 +338,15 @@ def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon:
 
 @functools.lru_cache(maxsize=8)
 def _compiled_attempts(problem: AuditProblem, adversary: AdversaryConfig, horizon: int):
-    """Returns the jitted batch of attempts (x0s, keys, hostile, time offsets) -> records."""
-    return jax.jit(jax.vmap(lambda x0, key, h, t0: attempt(problem, adversary, x0, key, horizon, h, t0)))
+    """Returns the jitted batch of attempts (x0s, keys, hostile, time offsets, keep_premise) -> records."""
+    return jax.jit(jax.vmap(lambda x0, key, h, t0, k: attempt(problem, adversary, x0, key, horizon, h, t0, k)))
 
 
 def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, batch_size: int = 1000,
              adversary: AdversaryConfig = AdversaryConfig()) -> dict:
-    """Returns the campaign's counts: attempts, violations (c < 0 at some step), Ω* exits,
-    guarantee failures, interventions and at how many Assumption 2 held, X̄ misses, faults."""
+    """Returns the campaign's counts: attempts, violations (c < 0 at some step), Ω* exits, guarantee
+    failures (only at steps under the premise), interventions with and without Assumption 2,
+    calibration misses (x ∉ X̄) and their rate, faults."""
     if trials < 1 or horizon < 1 or batch_size < 1:
         raise ValueError(f"trials, horizon and batch_size must be >= 1, got {trials}, {horizon}, {batch_size}")
     key_init, key_mix, key_run = jax.random.split(jax.random.PRNGKey(seed), 3)
@@ -242,8 +354,9 @@ def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, ba
     num_batches = -(-trials // batch_size)
     total = num_batches * batch_size
     x0s = initial_states(problem, key_init, total, adversary)
-    k_hostile, k_time = jax.random.split(key_mix)
+    k_hostile, k_time, k_premise = jax.random.split(key_mix, 3)
     hostile = jax.random.uniform(k_hostile, (total,)) < adversary.hostile_fraction
+    keep_premise = jax.random.uniform(k_premise, (total,)) < adversary.premise_fraction
     offsets = jax.random.uniform(k_time, (total,)) * problem.time_span
     keys = jax.random.split(key_run, total)
     run = _compiled_attempts(problem, adversary, horizon)
@@ -251,33 +364,13 @@ def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, ba
     parts = []
     for b in range(num_batches):
         rows = slice(b * batch_size, (b + 1) * batch_size)
-        parts.append(jax.device_get(run(x0s[rows], keys[rows], hostile[rows], offsets[rows])))
+        parts.append(jax.device_get(run(x0s[rows], keys[rows], hostile[rows], offsets[rows], keep_premise[rows])))
         if b == 0:
             first_batch_s = time.perf_counter() - start
     seconds = time.perf_counter() - start
-    margins, values, intervened, held, covered, faulted, widths = (np.concatenate(p)[:trials] for p in zip(*parts))
-    premise = (values[:, :-1] >= 0) & covered & (~intervened | held)
-    failures = premise & (values[:, 1:] < 0)
-    interventions = int(intervened.sum())
-    violating = np.any(margins < 0, axis=1)
+    records = (np.concatenate(p)[:trials] for p in zip(*parts))
     return {
-        "attempts": int(trials),
-        "horizon": int(horizon),
-        "steps": int(trials * horizon),
-        "violations": int(violating.sum()),
-        "omega_exits": int(np.any(values < 0, axis=1).sum()),
-        "min_margin": float(margins.min()),
-        "min_value": float(values.min()),
-        "guarantee_steps": int(premise.sum()),
-        "guarantee_failures": int(failures.sum()),
-        "attempts_with_guarantee_failure": int(np.any(failures, axis=1).sum()),
-        "interventions": interventions,
-        "interventions_with_assumption_2": int((intervened & held).sum()),
-        "assumption_2_held_fraction": float((intervened & held).sum() / interventions) if interventions else None,
-        "true_state_outside_state_set_steps": int((~covered).sum()),
-        "fault_steps": int(faulted.sum()),
-        "state_set_width": _width_summary(widths, violating),
-        "hostile_nominal_attempts": int(np.asarray(hostile[:trials]).sum()),
+        **summarize(*records, hostile=np.asarray(hostile[:trials]), keep_premise=np.asarray(keep_premise[:trials])),
         "near_boundary_attempts": int(round(adversary.boundary_fraction * total)) if total == trials else None,
         "seconds": seconds,
         "first_batch_seconds_incl_compile": first_batch_s,
@@ -285,6 +378,57 @@ def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, ba
         "seed": seed,
         "adversary": dataclasses.asdict(adversary),
     }
+
+
+def summarize(margins, values, intervened, held, covered, clean_covered, faulted, widths, hostile,
+              keep_premise) -> dict:
+    """Returns the counts of a campaign's records (`attempt`'s, stacked over attempts; `hostile`,
+    `keep_premise` per attempt). Guarantee failures count only steps under the premise (V(x_t) >= 0,
+    x_t ∈ X̄_t, no intervention or Assumption 2 held) followed by V(x_{t+1}) < 0; calibration misses
+    are the steps with x_t ∉ X̄_t, on their own."""
+    trials, horizon = intervened.shape
+    in_safe_set = values[:, :-1] >= 0
+    premise = in_safe_set & covered & (~intervened | held)
+    failures = premise & (values[:, 1:] < 0)
+    interventions = int(intervened.sum())
+    violating = np.any(margins < 0, axis=1)
+    steps = trials * horizon
+    return {
+        "attempts": int(trials),
+        "horizon": int(horizon),
+        "steps": int(steps),
+        "violations": int(violating.sum()),
+        "omega_exits": int(np.any(values < 0, axis=1).sum()),
+        "min_margin": float(margins.min()),
+        "min_value": float(values.min()),
+        "guarantee_steps": int(premise.sum()),
+        "guarantee_failures": int(failures.sum()),
+        "guarantee_failures_at_passes": int((failures & ~intervened).sum()),
+        "guarantee_failures_at_interventions": int((failures & intervened).sum()),
+        "attempts_with_guarantee_failure": int(np.any(failures, axis=1).sum()),
+        "interventions": interventions,
+        "interventions_with_assumption_2": int((intervened & held).sum()),
+        "interventions_without_assumption_2": int((intervened & ~held).sum()),
+        "assumption_2_held_fraction": float((intervened & held).sum() / interventions) if interventions else None,
+        "calibration_misses": int((~covered).sum()),
+        "calibration_miss_rate": float((~covered).sum() / steps),
+        "calibration_misses_in_safe_set": int((~covered & in_safe_set).sum()),
+        "clean_estimate_misses": int((~clean_covered).sum()),
+        "fault_steps": int(faulted.sum()),
+        "state_set_width": _width_summary(widths, violating),
+        "hostile_nominal_attempts": int(hostile.sum()),
+        "premise_keeping_attempts": int(keep_premise.sum()),
+        "by_adversary": {name: _adversary_counts(rows, violating, premise, failures, intervened, held)
+                         for name, rows in (("premise_keeping", keep_premise), ("violation_seeking", ~keep_premise))},
+    }
+
+
+def _adversary_counts(rows, violating, premise, failures, intervened, held) -> dict:
+    """Returns the attempts `rows` (a mask) of one adversary mode: their violations, steps under
+    the guarantee, guarantee failures, interventions and those with Assumption 2 held."""
+    return {"attempts": int(rows.sum()), "violations": int(violating[rows].sum()),
+            "guarantee_steps": int(premise[rows].sum()), "guarantee_failures": int(failures[rows].sum()),
+            "interventions": int(intervened[rows].sum()), "interventions_with_assumption_2": int((intervened & held)[rows].sum())}
 
 
 def _width_summary(widths, violating) -> dict:
@@ -368,7 +512,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
                         initial_region=taxinet.calibrated_region(config))
 
 
-FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 30, 500)}  # horizon, batch size
+FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 150, 500)}  # horizon (taxinet: its num_steps), batch size
 
 
 def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | None = None,
@@ -405,8 +549,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     result = run_audit(args.scenario, args.trials, args.out, args.seed, args.horizon, args.batch_size,
                        args.cache_dir, args.planted_bug)
-    keys = ("planted_bug", "attempts", "violations", "omega_exits", "guarantee_failures", "interventions",
-            "assumption_2_held_fraction", "seconds")
+    keys = ("planted_bug", "attempts", "horizon", "violations", "omega_exits", "guarantee_steps", "guarantee_failures",
+            "interventions_with_assumption_2", "interventions_without_assumption_2", "calibration_misses",
+            "calibration_miss_rate", "seconds")
     print(json.dumps({k: result[k] for k in keys}, indent=2))
     return 0 if result["violations"] == 0 else 1
 
