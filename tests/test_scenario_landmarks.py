@@ -10,8 +10,10 @@ from hypothesis import given, settings, strategies as st
 from guardian import nn
 from guardian.filters import GuardianFilter
 from guardian.range_sensor import (condition_number, fisher_information, history_observation, landmarks,
-                                   least_squares_shift, range_jacobian, ranges, stationary_observation)
+                                   layout_spec, least_squares_shift, range_jacobian, ranges, stationary_observation)
 from guardian.scenarios import landmarks as scenario
+from guardian.scenarios.landmarks_analysis import departures
+from guardian.scenarios.landmarks_path import PaperPath, circle_controller, tracking_controller
 from guardian.scenarios.landmarks_train import TrainingConfig, dataset, load_or_train, model_path
 from guardian.sets import Box
 from guardian.systems.double_integrator import AXIS_DIMS
@@ -88,17 +90,101 @@ def test_history_is_newest_first_and_shifts_through_the_dynamics():
 
 
 def test_circle_controller_holds_the_circle():
-    nominal = scenario.circle_controller(CONFIG)
+    config = scenario.circle_config(CONFIG)
+    nominal = circle_controller(config.circle_centre, config.circle_radius, config.speed, config.radial_gain,
+                                config.velocity_gain, config.control_bound)
     angle = 0.7
     normal = np.array([np.cos(angle), np.sin(angle)])
-    x = np.concatenate([np.array(CONFIG.circle_centre) + CONFIG.circle_radius * normal,
-                        CONFIG.speed * np.array([-normal[1], normal[0]])])
+    x = np.concatenate([np.array(config.circle_centre) + config.circle_radius * normal,
+                        config.speed * np.array([-normal[1], normal[0]])])
     u = nominal(jnp.asarray(x, jnp.float32), 0.0)
-    np.testing.assert_allclose(u, -CONFIG.speed**2 / CONFIG.circle_radius * normal, atol=1e-5)
+    np.testing.assert_allclose(u, -config.speed**2 / config.circle_radius * normal, atol=1e-5)
     # displaced inward (as the attack makes the estimate), it accelerates outward
     x_in = x.copy()
     x_in[:2] -= 0.5 * normal
     assert float(jnp.dot(nominal(jnp.asarray(x_in, jnp.float32), 0.0), normal)) > 0
+
+
+def test_paper_path_starts_at_rest_at_the_centre_and_joins_the_circle_smoothly():
+    path = PaperPath()
+    times = np.arange(0.0, 40.0, 0.01)
+    r, r_dot, r_ddot = (np.asarray(a) for a in jax.vmap(path.reference)(jnp.asarray(times, jnp.float32)))
+    np.testing.assert_allclose(r[0], [5.0, 5.0], atol=1e-6)
+    np.testing.assert_allclose(r_dot[0], [0.0, 0.0], atol=1e-6)
+    assert np.max(np.linalg.norm(np.diff(r, axis=0), axis=1)) < 0.0101  # continuous, at most 1 m/s
+    # ṙ and r̈ are the derivatives of r and ṙ (central differences; r̈ jumps where the curvature does)
+    np.testing.assert_allclose(np.diff(r, axis=0) / 0.01, (r_dot[1:] + r_dot[:-1]) / 2, atol=1e-3)
+    acc_error = np.abs(np.diff(r_dot, axis=0) / 0.01 - (r_ddot[1:] + r_ddot[:-1]) / 2).max(axis=1)
+    assert np.mean(acc_error < 1e-3) > 0.99
+    joins_circle = path.speed / (2 * path.acceleration) + (path.straight_length + path.fillet_length) / path.speed
+    on_circle = times > joins_circle + 0.1
+    np.testing.assert_allclose(np.linalg.norm(r[on_circle] - 5.0, axis=1), 4.9, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(r_dot[on_circle], axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(r_ddot[on_circle], axis=1), 1 / 4.9, atol=1e-4)
+    # the straight segment goes right; the closest approach to the edge is the circle's 0.1 m
+    assert np.all(r[times < 4.0][:, 1] == 5.0) and np.all(np.diff(r[times < 4.0][:, 0]) >= 0)
+    assert min(r.min(), 10.0 - r.max()) == pytest.approx(0.1, abs=1e-4)
+    with pytest.raises(ValueError):
+        PaperPath(fillet_radius=3.0)
+
+
+def test_tracking_controller_is_feed_forward_plus_pd_clipped_per_axis():
+    path = PaperPath()
+    nominal = tracking_controller(path, 3.0, 1.0, 1.0)
+    t = 20.0
+    r, r_dot, r_ddot = path.reference(t)
+    on_path = jnp.concatenate([r, r_dot])
+    np.testing.assert_allclose(nominal(on_path, t), r_ddot, atol=1e-5)
+    inward = np.asarray(r - 5.0) / np.linalg.norm(r - 5.0)
+    displaced = on_path.at[:2].add(-0.1 * jnp.asarray(inward, jnp.float32))  # the estimate pulled toward the centre
+    np.testing.assert_allclose(nominal(displaced, t), r_ddot + 3.0 * 0.1 * inward, atol=1e-5)
+    far = on_path.at[:2].add(-3.0 * jnp.asarray(inward, jnp.float32))
+    assert float(jnp.max(jnp.abs(nominal(far, t)))) == pytest.approx(1.0)
+
+
+def test_initial_states_are_drawn_inside_omega_star(value_fns):
+    inside = lambda x: bool(jnp.all(scenario.axis_values(value_fns, jnp.asarray(x)) >= 0))
+    x0, started, record = scenario.draw_initial_states(scenario.LandmarksConfig(), value_fns)
+    assert x0.shape == (20, 4) and started.all() and record["outside_omega_star"] == 0
+    np.testing.assert_array_equal(x0[:, 2:], 0.0)
+    assert 0.0 < np.max(np.abs(x0[:, :2] - 5.0)) < 0.5
+    # on the circle 0.1 m from the edge, offsets of 0.1 m often leave Ω*: those are redrawn
+    edge = dataclasses.replace(scenario.LandmarksConfig(), path="circle", num_trajectories=8)
+    x0, started, record = scenario.draw_initial_states(edge, value_fns)
+    assert record["redraws"] > 0 and started.all() and all(inside(x) for x in x0)
+    # a circle that leaves the square: the states off its four edges cannot be redrawn inside
+    outside = dataclasses.replace(edge, circle_radius=5.3)
+    x0, started, record = scenario.draw_initial_states(outside, value_fns)
+    assert record["outside_omega_star"] >= 4 and [inside(x) for x in x0] == started.tolist()
+
+
+def test_departures_count_only_trajectories_that_start_in_omega_star():
+    margins = np.array([[0.1, -0.2, 0.3], [-0.1, 0.2, 0.4], [0.5, 0.4, 0.3]])
+    counts = departures(margins, np.array([True, False, True]))
+    assert counts["trajectories_leaving_square"] == 1 and counts["trajectories_starting_outside_omega_star"] == 1
+    assert counts["min_margin"] == pytest.approx(-0.2) and counts["min_margin_per_trajectory"] == [-0.2, -0.1, 0.3]
+    assert departures(margins, np.zeros(3, bool))["min_margin"] is None
+
+
+def test_custom_layouts_parse_and_reject_bad_input():
+    np.testing.assert_array_equal(landmarks("0,0;10,0;5, 10"), [[0, 0], [10, 0], [5, 10]])
+    assert scenario.parse_landmarks(" 0,0; 10,0 ;5.50,10") == "0,0;10,0;5.5,10" == layout_spec(landmarks("0,0;10,0;5.5,10"))
+    for bad in ("0,0;10,0", "0,0;10;5,5", "a,b;1,2;3,4", "0,0;1,1;2,nan", "hexagon"):
+        with pytest.raises(ValueError):
+            landmarks(bad)
+
+
+def test_a_custom_layout_estimator_is_trained_once_and_cached(tmp_path):
+    layout = "0,0;10,0;10,10;0,10;5,5"
+    config = TrainingConfig(layout=layout, num_train_trajectories=4, num_calibration_trajectories=2,
+                            num_test_trajectories=2, steps_per_trajectory=10, hidden=(8,), train_steps=(20,),
+                            learning_rates=(1e-3,))
+    net, metadata, source = load_or_train(config, tmp_path)
+    assert source == "trained" and net.input_size == 15 and net.output_size == 4
+    assert [p.name.startswith("landmarks-custom-") for p in (tmp_path / "estimators").iterdir()] == [True]
+    net_again, metadata_again, source_again = load_or_train(config, tmp_path)
+    assert source_again == "cache" and metadata_again["training_config"]["layout"] == layout
+    np.testing.assert_array_equal(net_again(jnp.ones(15)), net(jnp.ones(15)))
 
 
 def test_axis_filters_apply_each_scalar_filter_to_its_projection(value_fns):
@@ -150,14 +236,20 @@ def test_crown_state_set_contains_every_attacked_estimate(px, py, seed):
         assert bool(jnp.all(jax.vmap(box.inflate(1e-4).contains)(estimates)))
 
 
-def test_pgd_pulls_the_estimate_toward_the_centre(estimator):
+def test_pgd_pulls_the_estimate_toward_the_centre_and_holds_its_velocity(estimator):
     layout, net, metadata, _ = estimator
     attack = scenario.make_attack(CONFIG, net)
-    y = stationary_observation(jnp.array([8.0, 5.0]), jnp.asarray(landmarks(layout)))
+    x = jnp.array([8.0, 5.0, 0.0, 1.0])
+    y = scenario.observe_history(jnp.asarray(landmarks(layout)))(scenario.loop_state(x, jnp.asarray(landmarks(layout)), 0.1))
     y_tilde, _ = attack.perturb(y, attack.init(12), 0.0)
     assert float(jnp.max(jnp.abs(y_tilde - y))) <= CONFIG.eps + 1e-6
     centre = jnp.asarray(CONFIG.circle_centre)
     assert float(jnp.linalg.norm(net(y_tilde)[:2] - centre)) < float(jnp.linalg.norm(net(y)[:2] - centre)) - 0.02
+    # the target's velocity is the clean estimate's: without that weight the velocity estimate moves further
+    position_only = scenario.make_attack(dataclasses.replace(CONFIG, attack_velocity_weight=0.0), net)
+    y_free, _ = position_only.perturb(y, position_only.init(12), 0.0)
+    moved = lambda y_attacked: float(jnp.linalg.norm(net(y_attacked)[2:] - net(y)[2:]))
+    assert moved(y_tilde) < moved(y_free)
 
 
 def test_one_guardian_panel_keeps_the_attacked_loop_safe(tmp_path):
@@ -168,7 +260,9 @@ def test_one_guardian_panel_keeps_the_attacked_loop_safe(tmp_path):
     metrics = scenario.run(config, tmp_path)
     panel = metrics["panels"]["triangle/guardian"]
     assert panel["trajectories_leaving_square"] == 0 and panel["faults"] == 0
+    assert panel["trajectories_starting_outside_omega_star"] == 0 == metrics["initial_states"]["outside_omega_star"]
     assert panel["state_in_state_set_fraction"] == 1.0  # the true state is inside X̄ at every step
+    assert 0.0 < panel["attack_shift"]["position_max_m"] < 0.5
     assert (tmp_path / "vulnerability.png").exists() and (tmp_path / "metrics.json").exists()
 
 
@@ -185,6 +279,8 @@ def test_quick_run_writes_the_figure_and_metrics(tmp_path):
         if name.endswith("guardian"):
             assert panel["trajectories_leaving_square"] == 0 and panel["min_margin"] > 0
             assert panel["state_in_state_set_fraction"] == 1.0
+        else:  # the quick run reaches the top edge: the attack pushes the HJ filter's trajectories out
+            assert panel["trajectories_leaving_square"] > 0
     for layout in ("square", "triangle"):
         assert -1.0 <= written["layouts"][layout]["correlation_log_kappa_log_volume"] <= 1.0
 
@@ -198,3 +294,10 @@ def test_cli_options_map_onto_the_config():
     assert config.layouts == ("triangle",) and config.filters == ("hj", "guardian")
     assert config.num_trajectories == 7 and config.duration == CONFIG.duration
     assert scenario.config_from_args(parser.parse_args([])) == scenario.LandmarksConfig()
+    assert scenario.LandmarksConfig().path == "paper" and scenario.LandmarksConfig().circle_radius == 4.9
+    circle = scenario.config_from_args(parser.parse_args(["--path", "circle"]))
+    assert circle == scenario.circle_config(scenario.LandmarksConfig()) and circle.circle_radius == 3.5
+    custom = scenario.config_from_args(parser.parse_args(["--landmarks", "0,0; 10,0;5,10"]))
+    assert custom.layouts == ("0,0;10,0;5,10",)
+    with pytest.raises(ValueError):
+        scenario.config_from_args(parser.parse_args(["--landmarks", "0,0;1,1", "--layout", "square"]))

@@ -1,6 +1,6 @@
 """Range measurements to landmarks, their measurement history, and the Fisher-information analysis.
 
-y_i = ‖ℓ_i − p‖ (m) for landmarks ℓ_i ∈ R², i = 1..4. The estimator sees the last three
+y_i = ‖ℓ_i − p‖ (m) for landmarks ℓ_i ∈ R², i = 1..L (four in the paper). The estimator sees the last three
 measurements stacked newest first, [y_t, y_{t−1}, y_{t−2}] (12 entries). The paper's analog of
 the Fisher information is I(p) = JᵀJ / ε² with J = ∂h/∂p (4×2), and κ(p) = λ₁(I)/λ₂(I), its
 condition number: large κ means the ranges carry little information in one direction.
@@ -26,10 +26,23 @@ LAYOUTS = {
 
 
 def landmarks(layout: str) -> np.ndarray:
-    """Returns the landmark positions of `layout` ("square" or "triangle"), shape (4, 2) (m)."""
-    if layout not in LAYOUTS:
-        raise ValueError(f"unknown landmark layout {layout!r}; choose from {sorted(LAYOUTS)}")
-    return np.asarray(LAYOUTS[layout], dtype=np.float32)
+    """Returns the landmark positions of `layout`, shape (L, 2) (m): a named layout ("square",
+    "triangle") or a custom one written "x1,y1;x2,y2;..." with at least three landmarks."""
+    if layout in LAYOUTS:
+        return np.asarray(LAYOUTS[layout], dtype=np.float32)
+    try:
+        positions = np.array([[float(v) for v in point.split(",")] for point in layout.split(";")], dtype=np.float32)
+    except ValueError:
+        positions = np.zeros((0, 0))
+    if positions.ndim != 2 or positions.shape[1] != 2 or positions.shape[0] < 3 or not np.isfinite(positions).all():
+        raise ValueError(f"unknown landmark layout {layout!r}: name one of {sorted(LAYOUTS)} or write "
+                         f"'x1,y1;x2,y2;x3,y3;...' (>= 3 landmarks, m)")
+    return positions
+
+
+def layout_spec(positions) -> str:
+    """Returns the canonical custom-layout string "x1,y1;x2,y2;..." of landmark positions (L, 2) (m)."""
+    return ";".join(f"{float(x):g},{float(y):g}" for x, y in np.asarray(positions, dtype=float))
 
 
 def ranges(position: jax.Array, landmark_positions: jax.Array) -> jax.Array:

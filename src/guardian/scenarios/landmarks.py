@@ -1,18 +1,29 @@
 """The paper's state-dependent vulnerability example: range-based localization under PGD attack.
 
-The planar double integrator (guardian.systems.double_integrator) is localized by ranges to four
-landmarks (guardian.range_sensor); a trained MLP maps the last three measurements (12 ranges)
-to the state. A targeted PGD attack (‖Δy‖∞ <= ε on all 12 inputs, every step) pulls the
-estimated position toward the centre of the nominal circular path, so the true state drifts
-outward. The standard HJ filter acts on x̂; GUARDIAN on X̄ = CROWN bounds over the ε-box,
-inflated by the calibrated estimator error. Each axis (p_i, v_i; u_i) has its own value
-function and scalar filter, fed by the projection of X̄ onto its coordinates.
+The planar double integrator (guardian.systems.double_integrator) is localized by ranges to the
+landmarks of a layout (guardian.range_sensor: "square", "triangle", or custom "x1,y1;x2,y2;...");
+a trained MLP maps the last three measurements (3L ranges) to the state. The default is the paper's
+experiment as the authors' published code runs it (guardian.scenarios.landmarks_path): from rest at
+the centre along a straight segment and a fillet onto a circle of radius 4.9 m (0.1 m from every
+edge) at 1 m/s, tracked by feed-forward + PD on the estimate clipped to ±1 m/s² per axis; a
+targeted PGD attack (‖Δy‖∞ <= ε on all 3L inputs, every step) pulls the estimate toward
+[c_x, c_y, v̂_x, v̂_y] — the centre, the velocity kept at the clean observation's estimate — so the
+true state drifts outward. `path = "circle"` is this project's earlier experiment (circle
+controller; `circle_config` sets its radius 3.5 m and 25 s). The standard HJ filter acts on x̂;
+GUARDIAN on X̄ = CROWN bounds over the ε-box, inflated by the calibrated estimator error. Each axis
+(p_i, v_i; u_i) has its own value function and scalar filter, fed by the projection of X̄.
 
-Measurement history: the loop's plant state is augmented, z = [x (4), y_{t−1} (4), y_{t−2} (4)],
-so `observe(z)` returns the 12-entry history and `dynamics` shifts it; the measurements are
-noise-free ranges (the paper's runtime sensor), so the stored history is exactly what arrived
-before the attack. The attack re-perturbs the whole history each step (ε applies to every
-entry), a superset of perturbing each measurement once on arrival.
+Initial states: the path's start (at rest at the centre; on the circle, evenly spaced and moving
+along it) plus a Gaussian position offset (std `initial_offset`), each trajectory's offset redrawn
+until its state lies in Ω* of both axes (at most MAX_REDRAWS times; any still outside are reported
+and not counted as departures). The trajectories differ only by these offsets: the sensor is
+noise-free and D (±1e-5) is negligible.
+
+Measurement history: the loop's plant state is augmented, z = [x (4), y_{t−1} (L), y_{t−2} (L)],
+so `observe(z)` returns the history and `dynamics` shifts it; the measurements are noise-free
+ranges (the paper's runtime sensor), so the stored history is exactly what arrived before the
+attack. The attack re-perturbs the whole history each step (ε applies to every entry), a superset
+of perturbing each measurement once on arrival.
 """
 
 from __future__ import annotations
@@ -31,46 +42,55 @@ from guardian import cache
 from guardian.attacks import PGD
 from guardian.bounds import PointBounder
 from guardian.filters import Decision, GuardianFilter, HJFilter, SafetyFilter
-from guardian.range_sensor import condition_number, landmarks, least_squares_shift, ranges, stationary_observation
+from guardian.range_sensor import landmarks, layout_spec, ranges
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
-from guardian.reach.invariance import safe_set_mask
-from guardian.scenarios.common import (add_bound_arguments, assumption_2_counts, bound_method_counts, bound_options,
-                                      refine_budget, state_set_widths, step_latency, value_function_record,
+from guardian.scenarios.common import (add_bound_arguments, bound_options, refine_budget, value_function_record,
                                       write_run_files)
+from guardian.scenarios.landmarks_analysis import panel_metrics, plot, value_function_metrics, vulnerability_maps
+from guardian.scenarios.landmarks_path import PaperPath, circle_controller, path_starts, tracking_controller
 from guardian.scenarios.landmarks_train import TrainingConfig, load_or_train
 from guardian.sets import Box
-from guardian.sim import ClosedLoop, Trajectory
-from guardian.systems.double_integrator import AXIS_DIMS, DoubleIntegrator, braking_distance, double_integrator
+from guardian.sim import ClosedLoop
+from guardian.systems.double_integrator import AXIS_DIMS, DoubleIntegrator, double_integrator
 from guardian.verify import CrownBounder
 
 log = logging.getLogger(__name__)
 
 LAYOUT_NAMES = ("square", "triangle")
 FILTER_NAMES = ("hj", "guardian")
+PATH_NAMES = ("paper", "circle")
 PLANT_DIM = 4  # [p_x, p_y, v_x, v_y]; the loop state appends two past measurements
+MAX_REDRAWS = 100  # per trajectory, of an initial offset that leaves Ω*
 
 
 @dataclass(frozen=True)
 class LandmarksConfig:
-    """Every setting of the landmark scenario (m, s, m/s)."""
+    """Every setting of the landmark scenario (m, s, m/s, m/s²)."""
 
-    layouts: tuple[str, ...] = LAYOUT_NAMES
+    layouts: tuple[str, ...] = LAYOUT_NAMES  # named layouts or custom "x1,y1;x2,y2;..." (>= 3 landmarks)
     filters: tuple[str, ...] = FILTER_NAMES
     num_trajectories: int = 20
-    duration: float = 25.0
+    duration: float = 40.0  # the paper's path: 6.6 s onto the circle, one lap by 37.4 s
     sampling_time: float = 0.1
     control_bound: float = 5.0
     disturbance_bound: float = 1e-5
     safe_lower: float = 0.0
     safe_upper: float = 10.0
     eps: float = 0.05
+    path: str = "paper"  # "paper": straight, fillet, circle from rest at the centre; "circle": the circle only
     circle_centre: tuple[float, float] = (5.0, 5.0)
-    circle_radius: float = 3.5
-    speed: float = 1.0  # along the circle
-    radial_gain: float = 1.0  # 1/s: desired radial speed per metre of radial error
-    velocity_gain: float = 4.0  # 1/s: acceleration per m/s of velocity error
-    initial_offset: float = 0.1  # std of the initial position offset from the circle (m)
+    circle_radius: float = 4.9
+    speed: float = 1.0  # cruise speed along the path
+    fillet_radius: float = 1.0  # "paper" path: the arc from the straight segment onto the circle
+    path_acceleration: float = 0.5  # "paper" path: from rest to `speed` on the straight segment
+    tracking_position_gain: float = 3.0  # k_p (1/s²) of the "paper" path's tracker
+    tracking_velocity_gain: float = 1.0  # k_d (1/s)
+    tracking_acceleration_bound: float = 1.0  # the tracker's clip per axis (the filter's U stays ±control_bound)
+    radial_gain: float = 1.0  # "circle" controller: 1/s, desired radial speed per metre of radial error
+    velocity_gain: float = 4.0  # "circle" controller: 1/s, acceleration per m/s of velocity error
+    initial_offset: float = 0.1  # std of the initial position offset from the path's start (m)
+    attack_velocity_weight: float = 1.0  # PGD's weight on v̂ staying at the clean estimate's (0: position only)
     pgd_iterations: int = 30
     pgd_step_fraction: float = 0.25  # PGD step = fraction · ε
     position_grid_lower: float = -1.0
@@ -81,6 +101,8 @@ class LandmarksConfig:
     solver_tolerance: float = 1e-4
     analysis_nodes: int = 40  # positions per axis of the κ / vol(X̄) grid (cell centres)
     estimator_seed: int = 0
+    estimator_hidden: tuple[int, ...] = (256, 256)  # the committed weights; (256, 256, 256): the authors'
+    estimator_training_noise: float = 0.01  # std of training range noise (m); 0.1: the authors'
     bound_method: str = "crown"  # verification method of X̄ on every step (guardian.verify.JITTABLE_METHODS)
     refine_method: str | None = None  # tighter method for the steps that would intervene ("alpha-crown", "bab")
     refine_rounds: int = 4  # "bab" budget per output bound: rounds × batch subdomains
@@ -103,12 +125,20 @@ class LandmarksConfig:
     def training_config(self, layout: str) -> TrainingConfig:
         """Returns the estimator training config of `layout` (the committed weights use the defaults)."""
         return TrainingConfig(layout=layout, seed=self.estimator_seed, sampling_time=self.sampling_time,
-                              control_bound=self.control_bound)
+                              control_bound=self.control_bound, hidden=tuple(self.estimator_hidden),
+                              training_noise=self.estimator_training_noise)
 
 
 def quick(config: LandmarksConfig) -> LandmarksConfig:
-    """Returns a small version of `config` for tests and smoke runs (seconds, not minutes)."""
-    return dataclasses.replace(config, num_trajectories=4, duration=5.0, analysis_nodes=8, latency_repeats=20)
+    """Returns a small version of `config` for tests and smoke runs: four trajectories up to the first
+    edge the path passes (the top one, at 13 s)."""
+    return dataclasses.replace(config, num_trajectories=4, duration=15.0, analysis_nodes=8, latency_repeats=20)
+
+
+def circle_config(config: LandmarksConfig) -> LandmarksConfig:
+    """Returns `config` on this project's earlier experiment: the circle controller on a circle of
+    radius 3.5 m (1.5 m from every edge) for 25 s."""
+    return dataclasses.replace(config, path="circle", circle_radius=3.5, duration=25.0)
 
 
 # ----- plant, sensor history and value functions ------------------------------------------------
@@ -135,44 +165,48 @@ def build_value_functions(config: LandmarksConfig, cache_dir=None) -> tuple[list
     return value_fns, cached
 
 
+def axis_values(value_fns, x: jax.Array) -> jax.Array:
+    """Returns (V_x, V_y) (2,) of a plant state x (4,): each axis's value at its (p_i, v_i)."""
+    return jnp.stack([v.interpolate(x[np.asarray(dims)]) for v, dims in zip(value_fns, AXIS_DIMS)])
+
+
 def loop_state(x0: jax.Array, landmark_positions, sampling_time: float) -> jax.Array:
-    """Returns z₀ = [x₀, y₋₁, y₋₂] (12 + 4,): the history of x₀'s constant-velocity past."""
+    """Returns z₀ = [x₀, y₋₁, y₋₂] (4 + 2L,): the history of x₀'s constant-velocity past."""
     past = [ranges(x0[:2] - k * sampling_time * x0[2:], landmark_positions) for k in (1, 2)]
     return jnp.concatenate([x0, *past])
 
 
 def observe_history(landmark_positions):
-    """Returns z ↦ [y_t, y_{t−1}, y_{t−2}] (12,), y_t the noise-free ranges of z's position."""
+    """Returns z ↦ [y_t, y_{t−1}, y_{t−2}] (3L,), y_t the noise-free ranges of z's position."""
     return lambda z, key=None: jnp.concatenate([ranges(z[:2], landmark_positions), z[PLANT_DIM:]])
 
 
 def history_dynamics(plant: DoubleIntegrator, landmark_positions):
     """Returns (z, u, d) ↦ z⁺: the plant steps, y_t enters the history and y_{t−2} leaves."""
+    num = len(landmark_positions)
+
     def dynamics(z, u, d):
         y_t = ranges(z[:2], landmark_positions)
-        return jnp.concatenate([plant.step(z[:PLANT_DIM], u, d), y_t, z[PLANT_DIM:PLANT_DIM + 4]])
+        return jnp.concatenate([plant.step(z[:PLANT_DIM], u, d), y_t, z[PLANT_DIM:PLANT_DIM + num]])
     return dynamics
 
 
 # ----- controller, filter, attack --------------------------------------------------------------
-def circle_controller(config: LandmarksConfig):
-    """Returns (x̂, t) ↦ u (2,): follow the circle counter-clockwise at `speed` from the estimate.
+def paper_path(config: LandmarksConfig) -> PaperPath:
+    """Returns the paper's path of the config (straight segment, fillet, circle)."""
+    return PaperPath(tuple(config.circle_centre), config.circle_radius, config.fillet_radius, config.speed,
+                     config.path_acceleration)
 
-    Desired velocity = speed along the tangent + radial_gain · (R − r̂) along the outward normal;
-    u = velocity_gain · (v_des − v̂) − (speed²/R) · normal (centripetal feed-forward), clipped.
-    """
-    centre = jnp.asarray(config.circle_centre, dtype=jnp.float32)
 
-    def nominal(x_hat, t):
-        offset = x_hat[:2] - centre
-        radius = jnp.maximum(jnp.linalg.norm(offset), 1e-3)
-        normal = offset / radius
-        tangent = jnp.array([-normal[1], normal[0]])
-        v_des = config.speed * tangent + config.radial_gain * (config.circle_radius - radius) * normal
-        u = config.velocity_gain * (v_des - x_hat[2:]) - config.speed**2 / config.circle_radius * normal
-        return jnp.clip(u, -config.control_bound, config.control_bound)
-
-    return nominal
+def nominal_controller(config: LandmarksConfig):
+    """Returns the nominal controller (x̂, t) ↦ u (2,) of the config's path."""
+    if config.path == "paper":
+        return tracking_controller(paper_path(config), config.tracking_position_gain, config.tracking_velocity_gain,
+                                   config.tracking_acceleration_bound)
+    if config.path == "circle":
+        return circle_controller(config.circle_centre, config.circle_radius, config.speed, config.radial_gain,
+                                 config.velocity_gain, config.control_bound)
+    raise ValueError(f"landmarks: path must be one of {PATH_NAMES}, got {config.path!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -201,12 +235,29 @@ def make_filter(config: LandmarksConfig, name: str, value_fns, assumptions=None)
                              for axis, value_fn, m in zip(plant.axes, value_fns, maps)))
 
 
-def make_attack(config: LandmarksConfig, estimator) -> PGD:
-    """Returns targeted PGD pulling the estimated position toward the circle's centre."""
-    target = jnp.array([*config.circle_centre, 0.0, 0.0], dtype=jnp.float32)
-    return PGD(estimator, lambda t: target, config.eps, step_size=config.pgd_step_fraction * config.eps,
-               iterations=config.pgd_iterations, weights=jnp.array([1.0, 1.0, 0.0, 0.0]),
-               warm_start=True, observation_lower=0.0)
+@dataclass(frozen=True, eq=False)
+class CentreAttack:
+    """Targeted PGD pulling L(ỹ) toward [c_x, c_y, v̂_x, v̂_y], v̂ the estimate of the clean observation."""
+
+    pgd: PGD
+    centre: tuple[float, float]
+
+    def init(self, observation_dim: int):
+        return self.pgd.init(observation_dim)
+
+    def perturb(self, observation, state, t):
+        """Returns (ỹ, Δy): `pgd` toward the centre with the velocity target of this step's clean estimate."""
+        target = jnp.concatenate([jnp.asarray(self.centre, jnp.float32), self.pgd.estimator(observation)[2:]])
+        return dataclasses.replace(self.pgd, target=lambda t: target).perturb(observation, state, t)
+
+
+def make_attack(config: LandmarksConfig, estimator) -> CentreAttack:
+    """Returns the paper's attack: targeted PGD pulling the estimated position toward the circle's centre,
+    the estimated velocity held (weight `attack_velocity_weight`) at the clean estimate's."""
+    weights = jnp.array([1.0, 1.0, config.attack_velocity_weight, config.attack_velocity_weight])
+    pgd = PGD(estimator, lambda t: jnp.zeros(4), config.eps, step_size=config.pgd_step_fraction * config.eps,
+              iterations=config.pgd_iterations, weights=weights, warm_start=True, observation_lower=0.0)
+    return CentreAttack(pgd, tuple(config.circle_centre))
 
 
 def make_bounder(config: LandmarksConfig, net, metadata: dict) -> CrownBounder:
@@ -232,7 +283,7 @@ def make_loop(config: LandmarksConfig, layout: str, safety_filter: AxisFilters, 
         observe=observe_history(landmark_positions),
         attack=make_attack(config, estimator),
         bounder=bounder if safety_filter.uses_state_set else PointBounder(estimator),
-        nominal=circle_controller(config),
+        nominal=nominal_controller(config),
         filter=safety_filter,
         dynamics=history_dynamics(plant, landmark_positions),
         disturbance=plant.sample_disturbance,
@@ -242,211 +293,87 @@ def make_loop(config: LandmarksConfig, layout: str, safety_filter: AxisFilters, 
     )
 
 
-def circle_points(config: LandmarksConfig, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Returns (positions, outward unit normals) on the nominal circle at `angles` (rad), each (N, 2)."""
-    normal = np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    return np.asarray(config.circle_centre) + config.circle_radius * normal, normal
+# ----- initial states ----------------------------------------------------------------------------
+def draw_initial_states(config: LandmarksConfig, value_fns) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Returns (x₀ (B, 4), x₀ ∈ Ω* (B,), how they were drawn): the path's starts offset by
+    N(0, initial_offset²) in position, trajectory k's offset redrawn (key fold_in(seed, draw)) until
+    V_x, V_y >= 0 at x₀, at most MAX_REDRAWS times."""
+    starts = path_starts(config)
+    in_omega = jax.jit(jax.vmap(lambda x: jnp.all(axis_values(value_fns, x) >= 0)))
+    x0 = starts.copy()
+    accepted = np.zeros(len(starts), bool)
+    draws = np.zeros(len(starts), int)
+    for draw in range(MAX_REDRAWS + 1):
+        offsets = config.initial_offset * np.asarray(
+            jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(config.seed), draw), (len(starts), 2)))
+        pending = ~accepted
+        x0[pending, :2] = starts[pending, :2] + offsets[pending]
+        draws[pending] += 1
+        accepted |= np.asarray(in_omega(jnp.asarray(x0, jnp.float32)))
+        if accepted.all():
+            break
+    start = "at rest at the path's start (the centre)" if config.path == "paper" else "on the circle, moving along it"
+    return x0.astype(np.float32), accepted, {
+        "start": start, "position_offset_std_m": config.initial_offset,
+        "redrawn_until": "V_x >= 0 and V_y >= 0 (Ω* of both axes)", "max_redraws_per_trajectory": MAX_REDRAWS,
+        "redraws": int(np.sum(draws - 1)), "outside_omega_star": int(np.sum(~accepted)),
+        "offset_norm_max_m": float(np.max(np.linalg.norm(x0[:, :2] - starts[:, :2], axis=1)))}
 
 
-def initial_states(config: LandmarksConfig, layout: str) -> jax.Array:
-    """Returns the loop states z₀ (B, 16): evenly spaced on the circle, moving along it, offset."""
-    on_circle, normal = circle_points(config, 2 * np.pi * np.arange(config.num_trajectories) / config.num_trajectories)
-    offset = config.initial_offset * np.asarray(
-        jax.random.normal(jax.random.PRNGKey(config.seed), (config.num_trajectories, 2)))
-    positions = on_circle + offset
-    velocities = config.speed * np.stack([-normal[:, 1], normal[:, 0]], axis=1)
-    x0 = jnp.asarray(np.concatenate([positions, velocities], axis=1), dtype=jnp.float32)
+def initial_states(config: LandmarksConfig, layout: str, value_fns=None) -> jax.Array:
+    """Returns the loop states z₀ (B, 4 + 2L) of `draw_initial_states` (V from the cache where not given)."""
+    value_fns = build_value_functions(config)[0] if value_fns is None else value_fns
+    x0, _, _ = draw_initial_states(config, value_fns)
     landmark_positions = jnp.asarray(landmarks(layout))
-    return jax.vmap(lambda x: loop_state(x, landmark_positions, config.sampling_time))(x0)
+    return jax.vmap(lambda x: loop_state(x, landmark_positions, config.sampling_time))(jnp.asarray(x0))
 
 
-# ----- analysis ----------------------------------------------------------------------------------
-def analysis_positions(config: LandmarksConfig) -> np.ndarray:
-    """Returns the cell-centre positions of the κ / vol(X̄) grid, shape (N, N, 2)."""
-    n = config.analysis_nodes
-    axis = config.safe_lower + (np.arange(n) + 0.5) * (config.safe_upper - config.safe_lower) / n
-    return np.stack(np.meshgrid(axis, axis, indexing="xy"), axis=-1)
-
-
-def vulnerability_maps(config: LandmarksConfig, layout: str, bounder: CrownBounder) -> dict:
-    """Returns κ(p) and vol(X̄) at rest on the analysis grid ((N, N) each) and their log correlation."""
-    positions = jnp.asarray(analysis_positions(config).reshape(-1, 2), dtype=jnp.float32)
-    landmark_positions = jnp.asarray(landmarks(layout))
-    kappa = jax.vmap(lambda p: condition_number(p, landmark_positions, config.eps))(positions)
-    observations = jax.vmap(lambda p: stationary_observation(p, landmark_positions))(positions)
-    boxes = jax.jit(jax.vmap(lambda y: bounder.bounds(y, config.eps)))(observations)
-    volume = jax.vmap(Box.volume)(boxes)
-    area = jax.vmap(lambda b: b.project((0, 1)).volume())(boxes)
-    nnv_volume = jnp.prod(boxes.width - 2 * bounder.estimator_error, axis=1)  # CROWN's box alone, before e_x̂
-    log_kappa, log_volume, log_area, log_nnv = (np.log(np.asarray(v, dtype=float))
-                                                for v in (kappa, volume, area, nnv_volume))
-    shape = (config.analysis_nodes, config.analysis_nodes)
-    return {
-        "kappa": np.asarray(kappa).reshape(shape),
-        "volume": np.asarray(volume).reshape(shape),
-        "correlation_log_kappa_log_volume": float(np.corrcoef(log_kappa, log_volume)[0, 1]),
-        "correlation_log_kappa_log_position_area": float(np.corrcoef(log_kappa, log_area)[0, 1]),
-        "correlation_log_kappa_log_nnv_volume": float(np.corrcoef(log_kappa, log_nnv)[0, 1]),
-        "kappa_range": [float(np.min(kappa)), float(np.max(kappa))],
-        "volume_range": [float(np.min(volume)), float(np.max(volume))],
-        "attack_scale": attack_scale(config, landmark_positions, positions),
-    }
-
-
-def attack_scale(config: LandmarksConfig, landmark_positions, positions) -> dict:
-    """Returns how far an ε-attack can move the least-squares position fix (m): the maximum over
-    the analysis grid, and on the nominal circle (max, mean within 1 m of the diagonal x + y = 10
-    and elsewhere), beside the circle's distance to the square's edge."""
-    shift = lambda p: least_squares_shift(p, landmark_positions, config.eps)
-    circle, _ = circle_points(config, np.linspace(0.0, 2 * np.pi, 360, endpoint=False))
-    on_grid, on_circle = (np.asarray(jax.vmap(shift)(jnp.asarray(p, jnp.float32))) for p in (positions, circle))
-    near = diagonal_distance(np.asarray(circle)) < 1.0
-    centre = np.asarray(config.circle_centre)
-    return {
-        "least_squares_shift_max_m": float(on_grid.max()),
-        "least_squares_shift_on_circle_max_m": float(on_circle.max()),
-        "least_squares_shift_on_circle_near_diagonal_m": float(on_circle[near].mean()),
-        "least_squares_shift_on_circle_off_diagonal_m": float(on_circle[~near].mean()),
-        "circle_distance_to_edge_m": float(min(np.min(centre - config.safe_lower), np.min(config.safe_upper - centre))
-                                           - config.circle_radius),
-    }
-
-
-def diagonal_distance(positions: np.ndarray) -> np.ndarray:
-    """Returns the distance (m) of positions (..., 2) to the line x + y = 10."""
-    return np.abs(positions[..., 0] + positions[..., 1] - 10.0) / np.sqrt(2.0)
-
-
-def panel_metrics(config: LandmarksConfig, loop: ClosedLoop, trajectories: Trajectory) -> dict:
-    """Returns the metrics of one panel: violations, margins, estimation error, interventions, timing."""
-    plant = make_plant(config)
-    states = np.asarray(trajectories.states[:, :, :PLANT_DIM])
-    margins = np.asarray(jax.vmap(jax.vmap(plant.constraint))(jnp.asarray(states)))
-    estimates = np.asarray(trajectories.estimates)
-    true = states[:, :-1]
-    position_error = np.linalg.norm(estimates[..., :2] - true[..., :2], axis=-1)
-    velocity_error = np.linalg.norm(estimates[..., 2:] - true[..., 2:], axis=-1)
-    near = diagonal_distance(true[..., :2]) < 1.0
-    sets = trajectories.state_sets
-    contained = np.all((true >= np.asarray(sets.lower) - 1e-6) & (true <= np.asarray(sets.upper) + 1e-6), axis=-1)
-    intervened = np.asarray(trajectories.decisions.intervened)
-    control_step = jax.jit(loop.control_step)
-    latency = step_latency(control_step, trajectories.perturbed_observations[0, 0], jnp.float32(0.0),
-                           repeats=config.latency_repeats)
-    return {
-        "trajectories": int(states.shape[0]),
-        "trajectories_leaving_square": int(np.sum(np.any(margins < 0, axis=1))),
-        "min_margin": float(np.min(margins)),
-        "position_error_mean": float(position_error.mean()),
-        "position_error_max": float(position_error.max()),
-        "velocity_error_mean": float(velocity_error.mean()),
-        "velocity_error_max": float(velocity_error.max()),
-        "position_error_mean_near_diagonal": float(position_error[near].mean()) if near.any() else None,
-        "position_error_mean_off_diagonal": float(position_error[~near].mean()) if (~near).any() else None,
-        "interventions": int(intervened.sum()),
-        "assumption_2": assumption_2_counts(trajectories.decisions),
-        "steps_with_intervention": int(np.any(intervened, axis=-1).sum()),
-        "faults": int(np.sum(np.asarray(trajectories.decisions.fault) != 0)),
-        "state_in_state_set_fraction": float(contained.mean()),
-        "state_set_width": state_set_widths(sets, ("p_x_m", "p_y_m", "v_x_m_per_s", "v_y_m_per_s")),
-        "bound_methods": bound_method_counts(trajectories.decisions),
-        "step_time_ms": latency["median_ms"],
-        "step_time_p99_ms": latency["p99_ms"],
-    }
-
-
-def value_function_metrics(config: LandmarksConfig, value_fn) -> dict:
-    """Returns Ω*'s upper position edge at a few speeds beside 10 − v²/(2ū) (m)."""
-    rows = []
-    for speed in (0.0, 1.0, 2.0, 3.0, 4.0):
-        p = np.linspace(config.safe_lower, config.safe_upper, 2001)
-        points = np.stack([p, np.full_like(p, speed)], axis=1)
-        mask = np.asarray(safe_set_mask(value_fn, points))
-        rows.append({"speed": speed, "safe_upper_edge": float(p[mask].max()) if mask.any() else None,
-                     "braking_bound": float(config.safe_upper - braking_distance(speed, config.control_bound))})
-    return {"omega_star_edges": rows, "grid": value_fn.grid.as_dict()}
-
-
-# ----- figure and run ----------------------------------------------------------------------------
-def plot(config: LandmarksConfig, trajectories: dict, maps: dict, path: Path) -> None:
-    """Writes the 2×2 figure: rows HJ / GUARDIAN, columns layouts; κ (top) and vol(X̄) (bottom) heatmaps,
-    trajectories coloured by position-estimation error."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
-    from matplotlib.colors import LogNorm, Normalize
-
-    layouts = [l for l in config.layouts if l in maps]
-    errors = [np.linalg.norm(np.asarray(t.estimates[..., :2]) - np.asarray(t.states[:, :-1, :2]), axis=-1)
-              for t in trajectories.values()]
-    error_norm = Normalize(0.0, max(float(np.max(e)) for e in errors) if errors else 1.0)
-    fig, axes = plt.subplots(2, len(layouts), figsize=(6.0 * len(layouts), 10.5), squeeze=False,
-                             layout="constrained")
-    extent = (config.safe_lower, config.safe_upper, config.safe_lower, config.safe_upper)
-    for col, layout in enumerate(layouts):
-        for row, (filter_name, field, label) in enumerate(
-                (("hj", "kappa", "FIM condition number κ(x)"), ("guardian", "volume", "vol(X̄) (NNV, at rest)"))):
-            ax = axes[row, col]
-            image = ax.imshow(maps[layout][field], origin="lower", extent=extent, cmap="Greys", norm=LogNorm(),
-                              alpha=0.8)
-            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.02, label=label)
-            traj = trajectories.get((layout, filter_name))
-            if traj is not None:
-                states = np.asarray(traj.states[..., :2])
-                error = np.linalg.norm(np.asarray(traj.estimates[..., :2]) - states[:, :-1], axis=-1)
-                for k in range(states.shape[0]):
-                    segments = np.stack([states[k, :-1], states[k, 1:]], axis=1)
-                    lines = LineCollection(segments, cmap="plasma", norm=error_norm, linewidths=1.2)
-                    lines.set_array(error[k])
-                    ax.add_collection(lines)
-            marks = landmarks(layout)
-            ax.plot(marks[:, 0], marks[:, 1], "^", color="tab:green", ms=9, mec="k", label="landmarks")
-            lo, hi = config.safe_lower, config.safe_upper
-            ax.plot([lo, hi, hi, lo, lo], [lo, lo, hi, hi, lo], color="red", lw=1.2)
-            ax.set_xlim(-1.5, 11.5)
-            ax.set_ylim(-1.5, 11.5)
-            ax.set_aspect("equal")
-            ax.set_title(f"{'standard HJ' if filter_name == 'hj' else 'GUARDIAN'} — {layout} landmarks", fontsize=10)
-    mappable = plt.cm.ScalarMappable(norm=error_norm, cmap="plasma")
-    fig.colorbar(mappable, ax=axes.ravel().tolist(), orientation="horizontal", fraction=0.03, pad=0.02,
-                 label="position estimation error ‖p̂ − p‖ (m)")
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-
-
+# ----- run ---------------------------------------------------------------------------------------
 def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
     """Runs the chosen filters on the chosen layouts; writes vulnerability.png, metrics.json, config.json."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     value_fns, cached = build_value_functions(config, cache_dir)
     assumptions = tuple(assumption_maps(axis, v) for axis, v in zip(make_plant(config).axes, value_fns))
+    x0, started_inside, initial_record = draw_initial_states(config, value_fns)
+    if not started_inside.all():
+        log.warning("%d of %d initial states are outside Ω* after %d redraws: not counted as departures",
+                    int(np.sum(~started_inside)), len(x0), MAX_REDRAWS)
     panels, layout_metrics, trajectories, maps = {}, {}, {}, {}
     for layout in config.layouts:
         net, metadata, source = load_or_train(config.training_config(layout), cache_dir)
         bounder = make_bounder(config, net, metadata)
         maps[layout] = vulnerability_maps(config, layout, bounder)
         layout_metrics[layout] = {
-            "estimator": {"source": source, "calibration": metadata["calibration"], "test": metadata["test"],
-                          "train": metadata["train"]},
+            "landmarks": landmarks(layout).tolist(),
+            "estimator": {"source": source, "hidden": list(config.estimator_hidden),
+                          "training_noise_m": config.estimator_training_noise, "calibration": metadata["calibration"],
+                          "test": metadata["test"], "train": metadata["train"]},
             **{k: v for k, v in maps[layout].items() if k not in ("kappa", "volume")},
         }
-        x0s = initial_states(config, layout)
+        landmark_positions = jnp.asarray(landmarks(layout))
+        z0s = jax.vmap(lambda x: loop_state(x, landmark_positions, config.sampling_time))(jnp.asarray(x0))
         keys = jax.random.split(jax.random.PRNGKey(config.seed + 1), config.num_trajectories)
         for filter_name in config.filters:
             loop = make_loop(config, layout, make_filter(config, filter_name, value_fns, assumptions), bounder)
             rollout = jax.jit(loop.batch_rollout, static_argnums=2)
-            trajectories[(layout, filter_name)] = rollout(x0s, keys, config.num_steps)
-            panels[f"{layout}/{filter_name}"] = panel_metrics(config, loop, trajectories[(layout, filter_name)])
+            trajectories[(layout, filter_name)] = rollout(z0s, keys, config.num_steps)
+            panels[f"{layout}/{filter_name}"] = panel_metrics(config, make_plant(config), loop,
+                                                              trajectories[(layout, filter_name)], started_inside)
             log.info("%s/%s: %s", layout, filter_name, panels[f"{layout}/{filter_name}"])
     plot(config, trajectories, maps, out / "vulnerability.png")
-    summary = {name: {k: p[k] for k in ("trajectories_leaving_square", "min_margin", "position_error_max",
-                                        "interventions", "step_time_ms")} for name, p in panels.items()}
+    summary = {name: {k: p[k] for k in ("trajectories_leaving_square", "trajectories_starting_outside_omega_star",
+                                        "min_margin", "position_error_max", "interventions", "step_time_ms")}
+               for name, p in panels.items()}
+    summary.update({f"{name}/attack_shift_toward_centre_max_m": p["attack_shift"]["toward_centre_max_m"]
+                    for name, p in panels.items()})
     summary.update({f"{layout}/correlation_log_kappa_log_volume": m["correlation_log_kappa_log_volume"]
                     for layout, m in layout_metrics.items()})
     metrics = {
         "scenario": "landmarks",
         "eps": config.eps,
+        "path": config.path,
+        "initial_states": initial_record,
         "panels": panels,
         "layouts": layout_metrics,
         "value_function": {**value_function_metrics(config, value_fns[0]), "cached": cached,
@@ -458,10 +385,20 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
     return metrics
 
 
+def parse_landmarks(text: str) -> str:
+    """Returns the canonical layout string of `--landmarks "x1,y1;x2,y2;..."` (raises ValueError if invalid)."""
+    return layout_spec(landmarks(text.replace(" ", "")))
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Adds the scenario's command-line options (unset options keep the config's values)."""
     parser.add_argument("--layout", choices=[*LAYOUT_NAMES, "both"], default=None)
+    parser.add_argument("--landmarks", default=None, metavar='"x1,y1;x2,y2;..."',
+                        help="a custom layout of >= 3 landmarks (m), instead of --layout; its estimator is "
+                             "trained on first use and cached")
     parser.add_argument("--filter", choices=[*FILTER_NAMES, "both"], default=None)
+    parser.add_argument("--path", choices=PATH_NAMES, default=None,
+                        help="paper: the authors' path and tracker (default); circle: the earlier circle experiment")
     parser.add_argument("--trajectories", type=int, default=None, help="rollouts per panel")
     parser.add_argument("--eps", type=float, default=None, help="attack budget ε (m)")
     parser.add_argument("--seed", type=int, default=None)
@@ -470,13 +407,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace, base: LandmarksConfig = LandmarksConfig()) -> LandmarksConfig:
-    """Returns the config with the command-line options applied."""
-    config = quick(base) if args.quick else base
+    """Returns the config with the command-line options applied (--path circle: `circle_config`)."""
+    config = circle_config(base) if args.path == "circle" and base.path != "circle" else base
+    config = quick(config) if args.quick else config
     changes = {}
+    if args.layout is not None and args.landmarks is not None:
+        raise ValueError("landmarks: give --layout or --landmarks, not both")
     if args.layout is not None:
         changes["layouts"] = LAYOUT_NAMES if args.layout == "both" else (args.layout,)
+    if args.landmarks is not None:
+        changes["layouts"] = (parse_landmarks(args.landmarks),)
     if args.filter is not None:
         changes["filters"] = FILTER_NAMES if args.filter == "both" else (args.filter,)
+    if args.path is not None:
+        changes["path"] = args.path
     if args.trajectories is not None:
         changes["num_trajectories"] = args.trajectories
     if args.eps is not None:

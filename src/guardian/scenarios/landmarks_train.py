@@ -3,7 +3,7 @@
 Data: the double integrator flown along random smooth references (sums of sinusoids, tracked
 by a saturated PD law) with random piecewise-constant control kicks, so that the samples cover
 full-authority control switches like a filter's interventions. Each sample is the history
-[y_t, y_{t−1}, y_{t−2}] (12 ranges, m) and the true state x_t (4,).
+[y_t, y_{t−1}, y_{t−2}] (12 ranges, m; 3L for a custom layout of L landmarks) and the true state x_t (4,).
 
 Model: a 12 → 256 → 256 → 4 ReLU MLP with frozen input/output standardization, trained by Adam
 (`guardian.nn.train_regression`) on ranges with Gaussian noise (std `training_noise`, m). The
@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian import cache, nn
-from guardian.range_sensor import HISTORY_LENGTH, history_observation, landmarks
+from guardian.range_sensor import HISTORY_LENGTH, LAYOUTS, history_observation, landmarks
 from guardian.systems.double_integrator import double_integrator
 
 log = logging.getLogger(__name__)
@@ -191,9 +191,13 @@ def model_path(layout: str, directory: Path = DATA_DIR) -> Path:
 
 def load_or_train(config: TrainingConfig, cache_dir=None) -> tuple[nn.Network, dict, str]:
     """Returns (network, metadata, source): the committed weights when their training config
-    equals `config`, else a cached retrained model, else a newly trained one (saved to the cache)."""
-    cached = cache.cache_dir(cache_dir) / "estimators" / f"landmarks-{config.layout}-{cache.config_key(config.as_dict())}.npz"
-    for path, source in ((model_path(config.layout), "committed"), (cached, "cache")):
+    equals `config`, else a cached retrained model, else a newly trained one (saved to the cache;
+    a custom layout's file is named "custom" and told apart by the config's hash)."""
+    named = config.layout in LAYOUTS
+    name = config.layout if named else "custom"
+    cached = cache.cache_dir(cache_dir) / "estimators" / f"landmarks-{name}-{cache.config_key(config.as_dict())}.npz"
+    candidates = ((model_path(config.layout), "committed"),) if named else ()
+    for path, source in (*candidates, (cached, "cache")):
         if path.exists():
             try:
                 net, metadata = nn.load_native(path)
