@@ -512,7 +512,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
                         initial_region=taxinet.calibrated_region(config))
 
 
-FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 150, 500)}  # horizon (taxinet: its num_steps), batch size
+FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 150, 500), "landmarks": (lambda **kwargs: __import__("guardian.scenarios.landmarks_audit", fromlist=["landmarks_problem"]).landmarks_problem(**kwargs), 100, 100)}  # horizon (taxinet: its num_steps), batch size
 
 
 def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | None = None,
