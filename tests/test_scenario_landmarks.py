@@ -122,10 +122,10 @@ def test_paper_path_starts_at_rest_at_the_centre_and_joins_the_circle_smoothly()
     np.testing.assert_allclose(np.linalg.norm(r_dot[on_circle], axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(r_ddot[on_circle], axis=1), 1 / 4.9, atol=1e-4)
     # the straight segment goes right; the closest approach to the edge is the circle's 0.1 m
-    assert np.all(r[times < 4.0][:, 1] == 5.0) and np.all(np.diff(r[times < 4.0][:, 0]) >= 0)
+    assert np.all(r[times < 3.0][:, 1] == 5.0) and np.all(np.diff(r[times < 3.0][:, 0]) >= 0)
     assert min(r.min(), 10.0 - r.max()) == pytest.approx(0.1, abs=1e-4)
     with pytest.raises(ValueError):
-        PaperPath(fillet_radius=3.0)
+        PaperPath(fillet_radius=2.5)
 
 
 def test_tracking_controller_is_feed_forward_plus_pd_clipped_per_axis():

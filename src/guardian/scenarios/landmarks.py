@@ -71,7 +71,7 @@ class LandmarksConfig:
     layouts: tuple[str, ...] = LAYOUT_NAMES  # named layouts or custom "x1,y1;x2,y2;..." (>= 3 landmarks)
     filters: tuple[str, ...] = FILTER_NAMES
     num_trajectories: int = 20
-    duration: float = 40.0  # the paper's path: 6.6 s onto the circle, one lap by 37.4 s
+    duration: float = 40.0  # the paper's path: on the circle at 7.8 s, past all four edges by 34.8 s, one lap by 38.6 s
     sampling_time: float = 0.1
     control_bound: float = 5.0
     disturbance_bound: float = 1e-5
@@ -82,7 +82,7 @@ class LandmarksConfig:
     circle_centre: tuple[float, float] = (5.0, 5.0)
     circle_radius: float = 4.9
     speed: float = 1.0  # cruise speed along the path
-    fillet_radius: float = 1.0  # "paper" path: the arc from the straight segment onto the circle
+    fillet_radius: float = 2.0  # "paper" path: the arc from the straight segment onto the circle (not published)
     path_acceleration: float = 0.5  # "paper" path: from rest to `speed` on the straight segment
     tracking_position_gain: float = 3.0  # k_p (1/s²) of the "paper" path's tracker
     tracking_velocity_gain: float = 1.0  # k_d (1/s)
@@ -130,8 +130,8 @@ class LandmarksConfig:
 
 
 def quick(config: LandmarksConfig) -> LandmarksConfig:
-    """Returns a small version of `config` for tests and smoke runs: four trajectories up to the first
-    edge the path passes (the top one, at 13 s)."""
+    """Returns a small version of `config` for tests and smoke runs: four trajectories past the first
+    edge the paper's path comes within 0.1 m of (the top one, at 11.7 s)."""
     return dataclasses.replace(config, num_trajectories=4, duration=15.0, analysis_nodes=8, latency_repeats=20)
 
 

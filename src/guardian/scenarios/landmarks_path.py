@@ -29,7 +29,7 @@ class PaperPath:
 
     centre: tuple[float, float] = (5.0, 5.0)
     radius: float = 4.9
-    fillet_radius: float = 1.0
+    fillet_radius: float = 2.0  # not published: its feed-forward at 1 m/s is half the tracker's ±1 m/s² clip
     speed: float = 1.0
     acceleration: float = 0.5  # along the straight segment, from rest to `speed`
 
