@@ -80,9 +80,10 @@ def refinement_latency(refine_method: str = "bab") -> dict:
     refined = dataclasses.replace(config, refine_method=refine_method)
     tight_loop = taxinet.make_loop(refined, safety_filter, observe, bounder,
                                    taxinet.make_refined_bounder(refined, bounder))
-    return {"crown": latency_by_outcome(loop.control_step, trajectory.perturbed_observations),
-            f"crown, {refine_method} when intervening": latency_by_outcome(tight_loop.control_step,
-                                                                          trajectory.perturbed_observations)}
+    observations = trajectory.perturbed_observations
+    return {"crown": latency_by_outcome(loop.control_step, observations, "crown"),
+            f"crown, {refine_method} when intervening": latency_by_outcome(tight_loop.control_step, observations,
+                                                                          "crown")}
 
 
 def run(num: int = 100) -> dict:

@@ -133,18 +133,21 @@ def state_set_widths(state_sets, names: tuple[str, ...], scales=None) -> dict:
             for i, name in enumerate(names)}
 
 
-def latency_by_outcome(control_step: Callable, observations, repeats: int = 20) -> dict:
+def latency_by_outcome(control_step: Callable, observations, first_method: str, repeats: int = 20) -> dict:
     """Returns median and p99 time (ms) of the jitted `control_step(y, t)` over a run's received observations
-    (T, n_y), split by whether the step intervened: passing steps keep CROWN's cost, intervening ones add
-    the u* search and any refinement."""
+    (T, n_y), by outcome: "passing" and "intervening" on the X̄ of `first_method`, and "refined: ..."
+    where that X̄ would have intervened and the refined one decided."""
+    from guardian.filters.base import bound_method_code
+
     step = jax.jit(control_step)
-    times = {"passing": [], "intervening": []}
+    times = {}
     for y in observations:
         decision = jax.block_until_ready(step(y, 0.0))[2]
-        times["intervening" if bool(decision.intervened) else "passing"].extend(
-            call_times(step, y, 0.0, repeats=repeats, warmup=0))
+        refined = int(np.asarray(decision.bound_method).reshape(-1)[0]) != bound_method_code(first_method)
+        outcome = ("refined: " if refined else "") + ("intervening" if np.any(decision.intervened) else "passing")
+        times.setdefault(outcome, []).extend(call_times(step, y, 0.0, repeats=repeats, warmup=0))
     return {outcome: {"median_ms": float(np.median(t) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3),
-                      "steps": len(t) // repeats} for outcome, t in times.items() if t}
+                      "steps": len(t) // repeats} for outcome, t in sorted(times.items())}
 
 
 def add_bound_arguments(parser, config_class) -> None:

@@ -38,7 +38,8 @@ from guardian.filters import GuardianFilter, PassThrough
 from guardian.montecarlo import replay_rollouts
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
-from guardian.scenarios.common import assumption_2_counts, step_latency, value_function_record, write_run_files
+from guardian.scenarios.common import (add_bound_arguments, assumption_2_counts, bound_method_counts, bound_options, latency_by_outcome, refine_budget,
+                                      state_set_widths, step_latency, value_function_record, write_run_files)
 from guardian.scenarios.taxinet_train import DATA_DIR, TrainingConfig
 from guardian.sensors.runway_camera import CameraConfig, GanCamera, observe as render_observe
 from guardian.sets import Box
@@ -88,6 +89,10 @@ class TaxinetConfig:
     # premise x ∈ X̄ holds wherever V >= 0; None: the paper's |p_y| <= 10 m alone
     heading_limit: float | None = None
     recursive_state_set: bool = True  # X̄_t ∩ f(X̄_{t-1}, u, D) (guardian.sim); False: the paper's X̄_t alone
+    bound_method: str = "crown"  # verification method of X̄ on every step (guardian.verify.JITTABLE_METHODS)
+    refine_method: str | None = None  # tighter method for the steps that would intervene ("alpha-crown", "bab")
+    refine_rounds: int = 4  # "bab" budget per output bound: rounds × batch subdomains
+    refine_batch: int = 8
     seed: int = 0
 
     def value_function_config(self) -> dict:
@@ -209,8 +214,9 @@ def make_attack(config: TaxinetConfig, estimator: nn.Network) -> PGD:
                warm_start=True, observation_lower=0.0, observation_upper=1.0)
 
 
-def make_loop(config: TaxinetConfig, safety_filter, observe, bounder) -> ClosedLoop:
-    """Returns the closed loop of the runway scenario around `safety_filter`."""
+def make_loop(config: TaxinetConfig, safety_filter, observe, bounder, refined_bounder=None) -> ClosedLoop:
+    """Returns the closed loop of the runway scenario around `safety_filter` (with the refinement policy
+    given `refined_bounder`)."""
     system = make_system(config)
     plant_disturbance = plant_disturbance_box()
     disturbance = lambda key: plant_disturbance.sample(key, 1)[0]
@@ -225,6 +231,7 @@ def make_loop(config: TaxinetConfig, safety_filter, observe, bounder) -> ClosedL
         eps=config.eps,
         sampling_time=system.sampling_time,
         predict=system.enclose if config.recursive_state_set else None,
+        refined_bounder=refined_bounder,
     )
 
 
@@ -245,7 +252,10 @@ def latency_parts(config: TaxinetConfig, loop: ClosedLoop, trajectory: Trajector
     y = trajectory.perturbed_observations[config.num_steps // 2]
     state_set = loop.bounder.bounds(y, config.eps)
     u_nominal = loop.nominal(loop.bounder.estimate(y), 0.0)
-    parts = {"control_step": step_latency(jax.jit(loop.control_step), y, jnp.float32(0.0))}
+    parts = {"control_step": step_latency(jax.jit(loop.control_step), y, jnp.float32(0.0)),
+             **({"control_step_by_outcome": latency_by_outcome(loop.control_step, trajectory.perturbed_observations,
+                                                              loop.bounder.method)}
+                if loop.refined_bounder is not None else {})}
     if isinstance(loop.filter, GuardianFilter):
         parts["crown"] = step_latency(jax.jit(loop.bounder.bounds), y, config.eps)
         parts["phi"] = step_latency(jax.jit(loop.filter.phi), state_set, u_nominal)
@@ -286,6 +296,8 @@ def trajectory_metrics(config: TaxinetConfig, loop: ClosedLoop, trajectory: Traj
         "true_state_outside_state_set_steps": int(np.sum(~covered)),
         "state_set_width_median": {"cross_track_m": float(np.median(widths[:, 0])),
                                    "heading_deg": float(np.rad2deg(np.median(widths[:, 1])))},
+        "state_set_width": state_set_widths(state_sets, ("cross_track_m", "heading_deg"), (1.0, np.rad2deg(1.0))),
+        "bound_methods": bound_method_counts(decisions),
         "rudder_deg": {"min": float(control_to_rudder(controls.min())), "max": float(control_to_rudder(controls.max()))},
         "step_time_ms": latency_parts(config, loop, trajectory),
         "monte_carlo": monte_carlo.summary(),
@@ -379,9 +391,17 @@ def estimator_error(config: TaxinetConfig, calibration: dict) -> list:
 
 
 def make_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict) -> "HeadingInRadians":
-    """Returns the CROWN bounder of the (p_y, θ) set, inflated by `estimator_error`."""
+    """Returns the `bound_method` bounder of the (p_y, θ) set, inflated by `estimator_error`."""
     error = estimator_error(config, calibration)
-    return HeadingInRadians(CrownBounder(estimator, jnp.asarray(error, jnp.float32)))
+    return HeadingInRadians(CrownBounder(estimator, jnp.asarray(error, jnp.float32), config.bound_method))
+
+
+def make_refined_bounder(config: TaxinetConfig, bounder: "HeadingInRadians") -> "HeadingInRadians | None":
+    """Returns the `refine_method` bounder of the steps that would intervene, or None without refinement."""
+    if config.refine_method is None:
+        return None
+    budget = refine_budget(config.refine_method, config.refine_rounds, config.refine_batch)
+    return HeadingInRadians(bounder.bounder.with_method(config.refine_method, **budget))
 
 
 def make_filters(config: TaxinetConfig, value_fn, assumptions=None) -> dict:
@@ -404,12 +424,13 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     value_time = time.perf_counter() - start
     observe, estimator, calibration = make_camera(config)
     bounder = make_bounder(config, estimator, calibration)
+    refined_bounder = make_refined_bounder(config, bounder)
     assumptions = assumption_maps(make_system(config), value_fn)
     filters = make_filters(config, value_fn, assumptions)
     runs, per_filter = {}, {}
     keys = jax.random.split(jax.random.PRNGKey(config.seed), 2 * len(filters))
     for k, (name, safety_filter) in enumerate(filters.items()):
-        loop = make_loop(config, safety_filter, observe, bounder)
+        loop = make_loop(config, safety_filter, observe, bounder, refined_bounder)
         rollout = jax.jit(loop.rollout, static_argnums=2)
         trajectory = jax.block_until_ready(rollout(initial_state(config), keys[2 * k], config.num_steps))
         state_sets = trajectory.state_sets if safety_filter.uses_state_set else \
@@ -449,6 +470,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=TaxinetConfig.seed)
     parser.add_argument("--recursive-state-set", action=argparse.BooleanOptionalAction, default=None,
                         help="intersect X̄ with the prediction of the last one (default: the config's)")
+    add_bound_arguments(parser, TaxinetConfig)
 
 
 def config_from_args(args: argparse.Namespace, base: TaxinetConfig = TaxinetConfig()) -> TaxinetConfig:
@@ -456,4 +478,4 @@ def config_from_args(args: argparse.Namespace, base: TaxinetConfig = TaxinetConf
     recursive = base.recursive_state_set if args.recursive_state_set is None else args.recursive_state_set
     return dataclasses.replace(base, camera=args.camera, models_dir=args.models_dir or base.models_dir,
                                estimator=args.estimator, eps=args.eps, num_rollouts=args.rollouts, seed=args.seed,
-                               recursive_state_set=recursive)
+                               recursive_state_set=recursive, **bound_options(args, base))
