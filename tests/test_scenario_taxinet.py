@@ -71,3 +71,47 @@ def test_attack_reach_never_exceeds_the_crown_bound():
     for row in reach["rows"]:
         assert 0.0 <= row["pgd_shift_m"] <= row["crown_shift_bound_m"] + 1e-3
     assert reach["edge_any_attack_can_hold"] or not reach["edge_pgd_can_hold"]
+
+
+
+def test_a_few_steps_of_the_closed_loop_with_crown_and_guardian():
+    """The real loop (render camera, CROWN X̄ on the pixels, recursive X̄, PGD at ε) with a nominal
+    controller that holds full left rudder, from 0.7 m inside the left edge heading 8° toward it:
+    without a filter the aircraft leaves the runway within 12 steps; with GUARDIAN the true state
+    stays in X̄, in Ω* and on the runway, every pass has Φ(X̄, u_nominal) >= 0, every intervention
+    carries an Assumption-2 code."""
+    import jax
+
+    from guardian.filters import ASSUMPTION_FAILED, ASSUMPTION_HELD, ASSUMPTION_NOT_CHECKED
+    from guardian.reach.assumptions import assumption_maps
+    from guardian.systems.taxi import MAX_RUDDER_DEG, rudder_to_control
+
+    config = dataclasses.replace(QUICK, num_steps=12, initial_state=(200.0, -9.3, -8.0))
+    value_fn, _ = taxinet.build_value_function(config)
+    observe, estimator, calibration = taxinet.make_camera(config)
+    bounder = taxinet.make_bounder(config, estimator, calibration)
+    system = taxinet.make_system(config)
+    filters = taxinet.make_filters(config, value_fn, assumption_maps(system, value_fn))
+    hard_left = lambda x_hat, t: rudder_to_control(-MAX_RUDDER_DEG) + 0.0 * x_hat[0]
+
+    def run(name):
+        loop = dataclasses.replace(taxinet.make_loop(config, filters[name], observe, bounder), nominal=hard_left)
+        return jax.jit(loop.rollout, static_argnums=2)(taxinet.initial_state(config), jax.random.PRNGKey(0),
+                                                        config.num_steps)
+
+    x0 = taxinet.initial_state(config)[1:]
+    assert float(value_fn.interpolate(x0)) >= 0  # Theorem 1's hypothesis x_0 ∈ Ω*
+    assert np.min(np.asarray(run("none").states)[:, 1]) < -system.half_width  # unfiltered, it leaves
+    trajectory = run("guardian")
+    states = np.asarray(trajectory.states)
+    lower, upper = np.asarray(trajectory.state_sets.lower), np.asarray(trajectory.state_sets.upper)
+    assert np.all((states[:-1, 1:] >= lower) & (states[:-1, 1:] <= upper))  # x_t ∈ X̄_t (CROWN + calibrated e)
+    assert np.all(np.abs(states[:, 1]) <= system.half_width)
+    assert np.all(np.asarray(jax.vmap(value_fn.interpolate)(states[:, 1:])) >= 0)
+    decisions = trajectory.decisions
+    intervened = np.asarray(decisions.intervened)
+    codes = np.asarray(decisions.assumption_2)
+    assert intervened.any()
+    assert np.all(np.isin(codes[intervened], [ASSUMPTION_HELD, ASSUMPTION_FAILED]))
+    assert np.all(codes[~intervened] == ASSUMPTION_NOT_CHECKED)
+    assert np.all(np.asarray(decisions.phi_nominal)[~intervened] >= 0)
