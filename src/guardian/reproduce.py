@@ -166,13 +166,11 @@ def _landmark_claims() -> tuple[Claim, ...]:
         return m["panels"][name]
     claims = []
     for layout in ("square", "triangle"):
-        claims.append(Claim(f"{layout}: GUARDIAN keeps every trajectory in the square",
-                            lambda m, l=layout: (f"{panel(m, l + '/guardian')['trajectories_leaving_square']} of "
-                                                 f"{panel(m, l + '/guardian')['trajectories']} leave",
+        claims.append(Claim(f"{layout}: GUARDIAN keeps every trajectory (starting in Ω*) in the square",
+                            lambda m, l=layout: (_departures(panel(m, l + "/guardian")),
                                                  panel(m, l + "/guardian")["trajectories_leaving_square"] == 0)))
         claims.append(Claim(f"{layout}: under the standard HJ filter some trajectories leave",
-                            lambda m, l=layout: (f"{panel(m, l + '/hj')['trajectories_leaving_square']} of "
-                                                 f"{panel(m, l + '/hj')['trajectories']} leave; " + _attack_scale(m, l),
+                            lambda m, l=layout: (_departures(panel(m, l + "/hj")) + "; " + _attack_scale(m, l),
                                                  panel(m, l + "/hj")["trajectories_leaving_square"] > 0)))
     claims += [
         Claim("triangle: larger estimation error near the diagonal x + y = 10",
@@ -180,6 +178,11 @@ def _landmark_claims() -> tuple[Claim, ...]:
                          f"{panel(m, 'triangle/hj')['position_error_mean_off_diagonal']:.3f} m",
                          panel(m, "triangle/hj")["position_error_mean_near_diagonal"]
                          > panel(m, "triangle/hj")["position_error_mean_off_diagonal"])),
+        Claim("near the diagonal the triangular layout gives more error than the square one",
+              lambda m: (f"triangle {panel(m, 'triangle/hj')['position_error_mean_near_diagonal']:.3f} m, square "
+                         f"{panel(m, 'square/hj')['position_error_mean_near_diagonal']:.3f} m (standard HJ panels)",
+                         panel(m, "triangle/hj")["position_error_mean_near_diagonal"]
+                         > panel(m, "square/hj")["position_error_mean_near_diagonal"])),
         Claim("triangle: vol(X̄) from NNV is larger where κ(x) is large (positive correlation)",
               lambda m: (f"corr(log κ, log vol) = {m['layouts']['triangle']['correlation_log_kappa_log_volume']:.2f}",
                          m["layouts"]["triangle"]["correlation_log_kappa_log_volume"] > 0)),
@@ -190,12 +193,19 @@ def _landmark_claims() -> tuple[Claim, ...]:
     return tuple(claims)
 
 
+def _departures(panel: dict) -> str:
+    """Returns a panel's departures among the trajectories starting in Ω*, and its closest approach."""
+    inside = panel["trajectories"] - panel["trajectories_starting_outside_omega_star"]
+    outside = f" ({panel['trajectories_starting_outside_omega_star']} started outside Ω*)" if inside < panel["trajectories"] else ""
+    return (f"{panel['trajectories_leaving_square']} of {inside} leave{outside}, closest approach "
+            f"{panel['min_margin']:+.3f} m, {panel['interventions']} interventions")
+
+
 def _attack_scale(m, layout: str) -> str:
-    scale, hj = m["layouts"][layout]["attack_scale"], m["panels"][layout + "/hj"]
-    return (f"{hj['interventions']} interventions; the attacked trajectories keep {hj['min_margin']:.2f} m from "
-            f"the edge (estimate off by at most {hj['position_error_max']:.2f} m and "
-            f"{hj['velocity_error_max']:.2f} m/s; an ε-attack moves the least-squares position fix by at most "
-            f"{scale['least_squares_shift_on_circle_max_m']:.2f} m on the circle)")
+    scale, shift = m["layouts"][layout]["attack_scale"], m["panels"][layout + "/hj"]["attack_shift"]
+    return (f"the attack pulls the estimate up to {shift['toward_centre_max_m']:.3f} m toward the centre "
+            f"(mean {shift['toward_centre_mean_m']:.3f} m) and the path's circle runs "
+            f"{scale['circle_distance_to_edge_m']:.2f} m from the edge")
 
 
 def _landmarks_config(module, quick):

@@ -23,6 +23,9 @@ from guardian.sets import Box
 from guardian.systems.double_integrator import braking_distance
 
 
+DIAGONAL_MIN_RADIUS = 2.0  # m from the centre: the part of a rollout the near/off-diagonal errors compare
+
+
 def analysis_positions(config) -> np.ndarray:
     """Returns the cell-centre positions of the κ / vol(X̄) grid, shape (N, N, 2)."""
     n = config.analysis_nodes
@@ -109,7 +112,11 @@ def panel_metrics(config, plant, loop, trajectories, started_inside) -> dict:
     true = states[:, :-1]
     position_error = np.linalg.norm(estimates[..., :2] - true[..., :2], axis=-1)
     velocity_error = np.linalg.norm(estimates[..., 2:] - true[..., 2:], axis=-1)
-    near = diagonal_distance(true[..., :2]) < 1.0
+    # the rollouts' top-left and bottom-right portions (the paper's): within 1 m of the diagonal x + y = 10,
+    # more than DIAGONAL_MIN_RADIUS from the centre (not the start, at rest there); `off`: the rest that far out
+    outer = np.linalg.norm(true[..., :2] - np.asarray(config.circle_centre), axis=-1) > DIAGONAL_MIN_RADIUS
+    near = outer & (diagonal_distance(true[..., :2]) < 1.0)
+    off = outer & ~near
     sets = trajectories.state_sets
     contained = np.all((true >= np.asarray(sets.lower) - 1e-6) & (true <= np.asarray(sets.upper) + 1e-6), axis=-1)
     intervened = np.asarray(trajectories.decisions.intervened)
@@ -128,7 +135,7 @@ def panel_metrics(config, plant, loop, trajectories, started_inside) -> dict:
         "velocity_error_mean": float(velocity_error.mean()),
         "velocity_error_max": float(velocity_error.max()),
         "position_error_mean_near_diagonal": float(position_error[near].mean()) if near.any() else None,
-        "position_error_mean_off_diagonal": float(position_error[~near].mean()) if (~near).any() else None,
+        "position_error_mean_off_diagonal": float(position_error[off].mean()) if off.any() else None,
         "attack_shift": attack_shift(loop, trajectories, config.circle_centre),
         "interventions": int(intervened.sum()),
         "assumption_2": assumption_2_counts(trajectories.decisions),
