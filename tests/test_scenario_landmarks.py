@@ -297,6 +297,9 @@ def test_cli_options_map_onto_the_config():
     assert scenario.LandmarksConfig().path == "paper" and scenario.LandmarksConfig().circle_radius == 4.9
     circle = scenario.config_from_args(parser.parse_args(["--path", "circle"]))
     assert circle == scenario.circle_config(scenario.LandmarksConfig()) and circle.circle_radius == 3.5
+    authors = scenario.config_from_args(parser.parse_args(["--estimator", "authors"]))
+    assert authors.training_config("square").hidden == (256, 256, 256) and authors.estimator_training_noise == 0.1
+    assert scenario.config_from_args(parser.parse_args(["--estimator", "project"])) == scenario.LandmarksConfig()
     custom = scenario.config_from_args(parser.parse_args(["--landmarks", "0,0; 10,0;5,10"]))
     assert custom.layouts == ("0,0;10,0;5,10",)
     with pytest.raises(ValueError):

@@ -62,6 +62,8 @@ FILTER_NAMES = ("hj", "guardian")
 PATH_NAMES = ("paper", "circle")
 PLANT_DIM = 4  # [p_x, p_y, v_x, v_y]; the loop state appends two past measurements
 MAX_REDRAWS = 100  # per trajectory, of an initial offset that leaves Ω*
+ESTIMATORS = {"project": {"estimator_hidden": (256, 256), "estimator_training_noise": 0.01},  # the committed weights
+              "authors": {"estimator_hidden": (256, 256, 256), "estimator_training_noise": 0.1}}  # trained on demand
 
 
 @dataclass(frozen=True)
@@ -399,6 +401,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--filter", choices=[*FILTER_NAMES, "both"], default=None)
     parser.add_argument("--path", choices=PATH_NAMES, default=None,
                         help="paper: the authors' path and tracker (default); circle: the earlier circle experiment")
+    parser.add_argument("--estimator", choices=sorted(ESTIMATORS), default=None,
+                        help="project: 12-256-256-4 trained with 0.01 m range noise (committed); authors: "
+                             "12-256-256-256-4 with 0.1 m noise (trained on first use, about 2 min per layout, cached)")
     parser.add_argument("--trajectories", type=int, default=None, help="rollouts per panel")
     parser.add_argument("--eps", type=float, default=None, help="attack budget ε (m)")
     parser.add_argument("--seed", type=int, default=None)
@@ -421,6 +426,8 @@ def config_from_args(args: argparse.Namespace, base: LandmarksConfig = Landmarks
         changes["filters"] = FILTER_NAMES if args.filter == "both" else (args.filter,)
     if args.path is not None:
         changes["path"] = args.path
+    if args.estimator is not None:
+        changes.update(ESTIMATORS[args.estimator])
     if args.trajectories is not None:
         changes["num_trajectories"] = args.trajectories
     if args.eps is not None:
