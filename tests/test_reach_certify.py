@@ -183,3 +183,18 @@ def test_guardian_certify_writes_the_certificate(tmp_path, capsys):
     written = json.loads((tmp_path / "certificate.json").read_text())["subsystems"]["scalar"]
     assert written["certified"] and written["certified_fraction"] == 1.0 and written["solve_report"]["converged"]
     assert '"level": 0.0' in capsys.readouterr().out
+
+
+def test_a_successor_margin_makes_a_tight_axis_value_certifiable():
+    """The landmark axis (p, v; u) on a 31 × 31 grid: the plain DP's V is tight along ∂Ω* and fails
+    there; with successor boxes inflated by 0.15 of a cell {V >= 0} certifies at level 0, a little smaller."""
+    axis = axis_system()
+    grid = Grid((-1.0, -6.0), (11.0, 6.0), (31, 31))
+    plain = solve_discrete(axis, grid, SolverConfig(tolerance=1e-4))[0]
+    margin = tuple(0.15 * h for h in grid.spacing)
+    robust = solve_discrete(axis, grid, SolverConfig(tolerance=1e-4, successor_margin=margin))[0]
+    assert not certify(plain, axis).certified
+    certificate = certify(robust, axis)
+    assert certificate.certified and certificate.level == 0.0
+    inside, inside_plain = (int((np.asarray(v.values) >= 0).sum()) for v in (robust, plain))
+    assert 0.85 * inside_plain < inside < inside_plain

@@ -1,6 +1,9 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from guardian.reach import Grid, SolverConfig, solve_continuous, solve_discrete
@@ -44,3 +47,36 @@ def test_enclosure_is_sound(center, radius, u, seed):
                SYSTEM.step(box.upper, u, SYSTEM.disturbance.upper)]
     np.testing.assert_allclose(enclosure.lower, corners[0], atol=1e-5)  # exact for affine systems
     np.testing.assert_allclose(enclosure.upper, corners[1], atol=1e-5)
+
+
+def _unstable(disturbance_bound: float):
+    """Returns x⁺ = 1.1 x + 0.1 (u + d), |u| <= 1, |d| <= disturbance_bound, safe |x| <= 2: the
+    largest robustly invariant set is |x| <= 1 - disturbance_bound."""
+    from guardian.systems.base import LinearSystem
+
+    return LinearSystem(sampling_time=0.1, control_lower=-1.0, control_upper=1.0,
+                        disturbance=Box(np.array([-disturbance_bound]), np.array([disturbance_bound])),
+                        A=np.array([[1.1]]), B=np.array([0.1]), E=np.array([[0.1]]), offset=np.zeros(1),
+                        safe_box=Box(np.array([-2.0]), np.array([2.0])))
+
+
+def test_a_successor_margin_is_the_dp_against_a_larger_disturbance():
+    """Inflating every successor box by r = 0.01 is the game against |d| <= 0.01 + r / 0.1 = 0.11,
+    whose Ω* is |x| <= 0.89 instead of 0.99; the margin only lowers V."""
+    grid = Grid((-3.0,), (3.0,), (601,))
+    config = SolverConfig(max_iterations=300)
+    plain, _ = solve_discrete(_unstable(0.01), grid, config)
+    margin, report = solve_discrete(_unstable(0.01), grid, dataclasses.replace(config, successor_margin=0.01))
+    larger, larger_report = solve_discrete(_unstable(0.11), grid, config)
+    assert report.iterations == larger_report.iterations  # the same game, iterate by iterate
+    assert margin.config["solver_config"]["successor_margin"] == 0.01
+    np.testing.assert_allclose(np.asarray(margin.values), np.asarray(larger.values), atol=1e-5)
+    assert np.all(np.asarray(margin.values) <= np.asarray(plain.values) + 1e-6)
+    safe = np.asarray(grid.coordinates(0))[np.asarray(margin.values) >= 0]
+    assert safe.max() == pytest.approx(0.89) and safe.min() == pytest.approx(-0.89)  # nodes every 0.01
+
+
+def test_a_successor_margin_must_be_finite_nonnegative_and_one_per_dimension():
+    for margin in (-0.1, float("nan"), (0.1, 0.1)):
+        with pytest.raises(ValueError, match="successor_margin"):
+            solve_discrete(SYSTEM, GRID, SolverConfig(successor_margin=margin))

@@ -6,6 +6,13 @@ The inner minimum over d is taken soundly: f({x}, u, D) is enclosed in a box and
 minimum of the interpolant of V_{k+1} over that box is used, so the computed V never exceeds
 the value of the interpolated game. The maximum over u is over a lattice that includes both
 control bounds.
+
+Optionally (`SolverConfig.successor_margin` = r > 0) every successor box is inflated by r on each
+side: V is then the value of the same game against D ⊕ [-r, r] per step, so {V >= 0} is a smaller
+set whose nodes keep their successors r away from {V < V(x)}: a margin for the cells between nodes
+that `guardian.reach.certify` checks. A margin on the value instead, V_k = min(c, max_u min_d
+V_{k+1}(f) - δ), has no fixed point: V(x) <= V(x⁺) - δ along the best successors, so every iterate
+is below max c - kδ.
 """
 
 from __future__ import annotations
@@ -24,11 +31,13 @@ from guardian.systems.base import ControlAffineSystem
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """Settings of the dynamic program: control lattice size, tolerance and iteration cap."""
+    """Settings of the dynamic program: control lattice size, tolerance, iteration cap, and the
+    successor margin r (state units, one for every dimension or one per dimension; 0: none)."""
 
     num_controls: int = 21
     tolerance: float = 1e-6
     max_iterations: int = 2000
+    successor_margin: float | tuple[float, ...] = 0.0
 
 
 @dataclass(frozen=True)
@@ -70,11 +79,16 @@ def solve_discrete(
     """
     if grid.ndim != system.state_dim:
         raise ValueError(f"grid has {grid.ndim} dimensions, system has {system.state_dim}")
+    margin = np.asarray(config.successor_margin, np.float32)
+    if margin.shape not in ((), (grid.ndim,)) or (margin < 0).any() or not np.isfinite(margin).all():
+        raise ValueError(f"successor_margin must be finite, >= 0 and a scalar or one per dimension ({grid.ndim}), "
+                         f"got {config.successor_margin}")
     nodes = grid.nodes().reshape(-1, grid.ndim).astype(jnp.float32)
     controls = control_lattice(system, config.num_controls)
     constraint = jax.vmap(system.constraint)(nodes)
     off_grid = jnp.min(constraint)
     boxes = successor_boxes(system, Box.tree_unflatten(None, (nodes, nodes)), controls)
+    boxes = Box.tree_unflatten(None, (boxes.lower - margin, boxes.upper + margin))
     # Every successor box fits a window of this many nodes, so the window minimum is exact.
     nodes_spanned = np.ceil(np.max(np.asarray(boxes.width), axis=(0, 1)) / grid.spacing) + 1
     window = int(max(2, nodes_spanned.max()))
