@@ -76,6 +76,7 @@ def test_summarize_counts_guarantee_failures_only_under_the_premise_and_calibrat
     assert summary["calibration_misses"] == summary["calibration_misses_in_safe_set"] == 1
     assert summary["calibration_miss_rate"] == pytest.approx(1 / 6) and summary["clean_estimate_misses"] == 1
     assert summary["violations"] == summary["omega_exits"] == 2
+    assert summary["first_violation_steps"] == [2, 3]  # c(x_2) < 0 in the first attempt, c(x_3) in the second
     assert summary["by_adversary"]["premise_keeping"]["guarantee_failures"] == 1
     assert summary["by_adversary"]["violation_seeking"] == {
         "attempts": 1, "violations": 1, "guarantee_steps": 1, "guarantee_failures": 0, "interventions": 1,

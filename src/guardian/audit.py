@@ -383,7 +383,8 @@ def campaign(problem: AuditProblem, trials: int, horizon: int, seed: int = 0, ba
 def summarize(margins, values, intervened, held, covered, clean_covered, faulted, widths, hostile,
               keep_premise) -> dict:
     """Returns the counts of a campaign's records (`attempt`'s, stacked over attempts; `hostile`,
-    `keep_premise` per attempt). Guarantee failures count only steps under the premise (V(x_t) >= 0,
+    `keep_premise` per attempt), with the step of each violating attempt's first violation (sorted; step
+    k: c(x_k) < 0). Guarantee failures count only steps under the premise (V(x_t) >= 0,
     x_t ∈ X̄_t, no intervention or Assumption 2 held) followed by V(x_{t+1}) < 0; calibration misses
     are the steps with x_t ∉ X̄_t, on their own."""
     trials, horizon = intervened.shape
@@ -398,6 +399,7 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
         "horizon": int(horizon),
         "steps": int(steps),
         "violations": int(violating.sum()),
+        "first_violation_steps": np.sort(np.argmax(margins < 0, axis=1)[violating]).tolist(),
         "omega_exits": int(np.any(values < 0, axis=1).sum()),
         "min_margin": float(margins.min()),
         "min_value": float(values.min()),
@@ -512,7 +514,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
                         initial_region=taxinet.calibrated_region(config))
 
 
-FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 150, 500), "landmarks": (lambda **kwargs: __import__("guardian.scenarios.landmarks_audit", fromlist=["landmarks_problem"]).landmarks_problem(**kwargs), 100, 100)}  # horizon (taxinet: its num_steps), batch size
+FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 150, 500)}  # horizon (taxinet: its num_steps), batch size
 
 
 def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | None = None,
