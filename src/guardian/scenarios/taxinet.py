@@ -38,8 +38,9 @@ from guardian.filters import GuardianFilter, PassThrough
 from guardian.montecarlo import replay_rollouts
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
-from guardian.scenarios.common import (add_bound_arguments, assumption_2_counts, bound_method_counts, bound_options, latency_by_outcome, refine_budget,
-                                      state_set_widths, step_latency, value_function_record, write_run_files)
+from guardian.scenarios.common import (add_bound_arguments, assumption_2_counts, bound_method_counts, bound_options,
+                                      latency_by_outcome, refine_budget, state_set_widths, step_latency,
+                                      value_function_record, write_run_files)
 from guardian.scenarios.taxinet_train import DATA_DIR, TrainingConfig
 from guardian.sensors.runway_camera import CameraConfig, GanCamera, observe as render_observe
 from guardian.sets import Box
