@@ -81,15 +81,16 @@ def _worst_successor_value(value_fn, state_set, u):
 
 
 def test_runtime_and_loop_use_the_same_policy(setup):
-    crown, _, safety_filter, decide = setup
-    tight = crown.with_method("bab", rounds=4, batch=8)
+    crown, _, safety_filter, _ = setup
+    tight = crown.with_method("alpha-crown")  # the same plumbing whatever the method; a cheap compile
+    decide = jax.jit(lambda y: bounded_decision(safety_filter, crown, y, EPS, jnp.float32(1.0), refined_bounder=tight))
     guardian = Guardian(safety_filter, crown, EPS, observation_dim=2, refined_bounder=tight)
     loop = ClosedLoop(observe=None, attack=None, bounder=crown, nominal=lambda x_hat, t: jnp.float32(1.0),
                       filter=safety_filter, dynamics=None, disturbance=None, eps=EPS, sampling_time=0.1,
                       refined_bounder=tight)
     step = jax.jit(loop.control_step)
     for y in _observations()[::9]:
-        expected = decide(y, True)[1]
+        expected = decide(y)[1]
         runtime = guardian.step(y, 1.0)
         _, _, looped = step(y, 0.0)
         for decision in (runtime, looped):

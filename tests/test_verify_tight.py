@@ -115,8 +115,8 @@ def test_more_budget_never_loosens_bab():
     net = _taxinet_shaped(4)
     x = jax.random.uniform(jax.random.PRNGKey(5), (128,))
     widths = [float(np.sum(np.asarray(_bounds(net, x - 0.03, x + 0.03, "bab", rounds=r, batch=8).width)))
-              for r in (0, 2, 8)]
-    assert widths[0] >= widths[1] - 1e-5 >= widths[2] - 2e-5
+              for r in (0, 6)]
+    assert widths[0] >= widths[1] - 1e-5 and widths[1] < widths[0]  # the rounds tighten this box
 
 
 def test_bab_splits_leaky_relu_and_keeps_sigmoid_relaxed():
