@@ -514,12 +514,21 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
                         initial_region=taxinet.calibrated_region(config))
 
 
-FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 150, 500)}  # horizon (taxinet: its num_steps), batch size
+def landmarks_problem(**kwargs) -> AuditProblem:
+    """Returns the landmark scenario's AuditProblem (`guardian.scenarios.landmarks_audit`, which imports this module)."""
+    from guardian.scenarios.landmarks_audit import landmarks_problem as build
+
+    return build(**kwargs)
+
+
+# horizon (taxinet: its num_steps), batch size
+FAMILIES = {"scalar": (scalar_problem, 100, 2000), "taxinet": (taxinet_problem, 150, 500),
+            "landmarks": (landmarks_problem, 100, 100)}
 
 
 def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | None = None,
               batch_size: int | None = None, cache_dir=None, planted_bug: str | None = None) -> dict:
-    """Runs the campaign on `scenario` ("scalar" or "taxinet"; GUARDIAN with `planted_bug` where
+    """Runs the campaign on `scenario` (a key of FAMILIES; GUARDIAN with `planted_bug` where
     given), writes out/audit.json, returns it."""
     if scenario not in FAMILIES:
         raise ValueError(f"audit: scenario must be one of {sorted(FAMILIES)}, got {scenario!r}")
