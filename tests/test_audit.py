@@ -120,7 +120,7 @@ def test_the_assumption_2_penalty_vanishes_only_where_the_node_check_passes():
     assert float(audit._assumption_2_penalty(None)(box(lower[0], upper[0]))) == 0.0
 
 
-def test_the_premise_objective_has_gradients_through_the_estimator_and_phi(problems):
+def test_pgd_on_the_premise_objective_lowers_it_through_the_estimator(problems):
     """Near ∂Ω* under a nominal control that drives at the edge (the filter passes it), PGD on the
     premise objective lowers it: the gradient runs through the estimator and the nominal control."""
     problem = problems["guardian"]
