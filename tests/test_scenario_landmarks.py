@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 
 from guardian import nn
 from guardian.filters import GuardianFilter
@@ -57,9 +57,11 @@ def test_triangle_layout_is_poorly_conditioned_along_its_diagonal():
 @settings(max_examples=30, deadline=None)
 @given(st.floats(0.5, 9.5), st.floats(0.5, 9.5), st.sampled_from(["square", "triangle"]), st.integers(0, 100))
 def test_least_squares_shift_is_the_worst_move_of_the_fix(x, y, layout, seed):
-    """No range perturbation within ε moves the linearized fix further; a cube vertex reaches it."""
+    """No range perturbation within ε moves the linearized fix further; a cube vertex reaches it (away
+    from the landmarks themselves, where a range has no gradient: the triangle's centre landmark)."""
     marks = jnp.asarray(landmarks(layout))
     p = jnp.array([x, y], jnp.float32)
+    assume(float(jnp.min(jnp.linalg.norm(marks - p, axis=1))) > 0.1)
     shift = float(least_squares_shift(p, marks, 0.05))
     pseudo_inverse = np.linalg.pinv(np.asarray(range_jacobian(p, marks)))
     deltas = np.random.default_rng(seed).uniform(-0.05, 0.05, (2000, 4))
