@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     repro.set_defaults(handler=_reproduce)
     audit = sub.add_parser("audit", help="an adversarial soundness campaign against GUARDIAN",
                            add_help=False)
-    audit.add_argument("scenario", help="scalar or taxinet")
+    audit.add_argument("scenario", help="scalar, taxinet or landmarks")
     audit.add_argument("rest", nargs=argparse.REMAINDER)
     audit.set_defaults(handler=_audit)
     certify = sub.add_parser("certify", help="check that {V >= 0} of a scenario's value function is robustly "
