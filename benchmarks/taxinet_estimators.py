@@ -53,7 +53,7 @@ def study_row(weight: float, seed: int, rollouts: int, out: Path) -> dict:
         "guardian_interventions": guardian["interventions"],
         "assumption_2_held": guardian["assumption_2"]["held"],
         "monte_carlo_departures": f"{guardian['monte_carlo']['departures']} / {guardian['monte_carlo']['num_rollouts']}",
-        "state_set_width_median_m": round(guardian["state_set_width_median"]["cross_track_m"], 1),
+        "state_set_width_median_m": round(guardian["state_set_width"]["cross_track_m"]["median"], 1),
     }
 
 

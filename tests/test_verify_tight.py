@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_verify_soundness import _mlp, _pgd_extremes
 
-from guardian.nn import Dense, LeakyReLU, Network, ReLU, Sigmoid, forward_flat
+from guardian.nn import Dense, LeakyReLU, Network, Sigmoid, forward_flat
 from guardian.sets import Box
 from guardian.verify import METHODS, CrownBounder, output_bounds
 from guardian.verify.affine_chain import backward, lower_network, objective_rows, rows_to_box

@@ -61,7 +61,6 @@ def trajectory_metrics(config: TaxinetConfig, loop: ClosedLoop, trajectory: Traj
     controls = np.asarray(decisions.applied_control)
     monte_carlo = replay_rollouts(system, controls, state_sets, key, config.num_rollouts, value_fn=value_fn)
     literal = replay_rollouts(system, controls, state_sets, key, config.num_rollouts)
-    widths = upper - lower
     metrics = {
         "runway_departures": int(np.sum(margins < 0)),
         "left_runway": bool(np.any(margins < 0)),
@@ -74,8 +73,6 @@ def trajectory_metrics(config: TaxinetConfig, loop: ClosedLoop, trajectory: Traj
         "state_set_outside_safe_steps": np.nonzero(outside_safe)[0].tolist(),
         "state_set_outside_safe_down_track_m": states[:-1, 0][outside_safe].round(2).tolist(),
         "true_state_outside_state_set_steps": int(np.sum(~covered)),
-        "state_set_width_median": {"cross_track_m": float(np.median(widths[:, 0])),
-                                   "heading_deg": float(np.rad2deg(np.median(widths[:, 1])))},
         "state_set_width": state_set_widths(state_sets, ("cross_track_m", "heading_deg"), (1.0, np.rad2deg(1.0))),
         "bound_methods": bound_method_counts(decisions),
         "rudder_deg": {"min": float(control_to_rudder(controls.min())), "max": float(control_to_rudder(controls.max()))},
