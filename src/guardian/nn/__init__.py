@@ -1,10 +1,11 @@
-"""Neural networks: the layer-chain type, its forward pass, loaders/savers, training and error calibration."""
+"""Neural networks: the layer-graph type, its forward pass, loaders/savers, training and error calibration."""
 
 from pathlib import Path
 
 from guardian.nn.network import (
-    Activation, Clip, Conv2d, Dense, Flatten, LeakyReLU, LinearLayer, Network, Normalization, ReLU, Reshape,
-    Sigmoid, Tanh, forward, forward_flat,
+    Activation, Add, AveragePool2d, Clip, Concat, Conv2d, Dense, Elu, Flatten, GlobalAveragePool, LeakyReLU, LinearLayer,
+    MatMul, MaxPool2d, Network, Normalization, Pad, ReLU, Reshape, Sigmoid, Softplus, Sub, Tanh, Transpose, forward,
+    forward_flat,
 )
 from guardian.nn.native import load_native, save
 from guardian.nn.nnet_loader import load_nnet
@@ -24,7 +25,8 @@ def load(path: str | Path) -> Network:
 
 
 __all__ = [
-    "Activation", "Clip", "Conv2d", "Dense", "ErrorCalibration", "Flatten", "LeakyReLU", "LinearLayer", "Network",
-    "Normalization", "ReLU", "Reshape", "Sigmoid", "Tanh", "calibrate_error", "forward", "forward_flat", "init_mlp",
-    "load", "load_native", "load_nnet", "load_onnx", "save", "train_regression",
+    "Activation", "Add", "AveragePool2d", "Clip", "Concat", "Conv2d", "Dense", "Elu", "ErrorCalibration", "Flatten",
+    "GlobalAveragePool", "LeakyReLU", "LinearLayer", "MatMul", "MaxPool2d", "Network", "Normalization", "Pad", "ReLU",
+    "Reshape", "Sigmoid", "Softplus", "Sub", "Tanh", "Transpose", "calibrate_error", "forward", "forward_flat",
+    "init_mlp", "load", "load_native", "load_nnet", "load_onnx", "save", "train_regression",
 ]

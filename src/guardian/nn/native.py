@@ -1,7 +1,8 @@
 """The project's own network format: one `.npz` with the layer arrays and a JSON header.
 
 The header (array `__header__`, UTF-8 bytes) is
-`{"format": "guardian-network", "version": 1, "input_shape": [...], "layers": [{"type": ..., static fields}], "metadata": {...}}`;
+`{"format": "guardian-network", "version": 1, "input_shape": [...], "layers": [{"type": ..., static fields}], "metadata": {...}}`,
+plus `"inputs": [[node, ...], ...]` for a network that is not a chain (see `Network.inputs`);
 layer k's arrays are stored as `layer{k}.{field}` (float32). `metadata` is any JSON-serializable
 dict (numpy/JAX arrays are written as nested lists), e.g. a calibrated estimator error and
 the training config.
@@ -38,6 +39,8 @@ def save(net: Network, path: str | Path, metadata: dict | None = None) -> Path:
         arrays.update({f"layer{k}.{name}": value for name, value in layer_arrays.items()})
     header = {"format": FORMAT, "version": VERSION, "input_shape": list(net.input_shape),
               "layers": configs, "metadata": metadata or {}}
+    if not net.is_chain:
+        header["inputs"] = [list(sources) for sources in net.inputs]
     text = json.dumps(header, default=_to_json)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as file:
@@ -57,7 +60,8 @@ def load_native(path: str | Path) -> tuple[Network, dict]:
                 prefix = f"layer{k}."
                 arrays = {name[len(prefix):]: data[name] for name in data.files if name.startswith(prefix)}
                 layers.append(from_numpy_config(config, arrays))
-            net = Network(tuple(layers), tuple(header["input_shape"]))
+            inputs = header.get("inputs")
+            net = Network(tuple(layers), tuple(header["input_shape"]), None if inputs is None else tuple(map(tuple, inputs)))
     except FileNotFoundError:
         raise
     except (OSError, EOFError, KeyError, TypeError, ValueError, zipfile.BadZipFile, UnicodeDecodeError) as err:

@@ -1,9 +1,9 @@
-"""The network type: a chain of layers (frozen dataclass pytrees) and its JAX forward pass.
+"""The network type: a graph of layers (a chain in the common case) and its JAX forward pass.
 
-Every layer maps one example (no batch axis) to one example. Layers are of two kinds:
-`LinearLayer` (an affine map: `linear` part plus `offset`) and `Activation` (an elementwise,
-monotone non-decreasing function). Verification (`guardian.verify`) relies on exactly this
-split, so every new layer type must be one of the two.
+A network's nodes are its input (node 0) and the output of each layer (layer i gives node i + 1);
+`inputs[i]` names the nodes layer i reads, earlier nodes only, so the layers are in topological
+order, and the last node is the output. `inputs=None` is the chain ((0,), (1,), ...). Layer
+types live in `guardian.nn.layers` and `guardian.nn.operators` (re-exported here).
 """
 
 from __future__ import annotations
@@ -16,215 +16,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def _pytree_layer(*array_fields: str):
-    """Returns a decorator making a frozen dataclass a pytree with `array_fields` as leaves."""
-
-    def wrap(cls):
-        cls = dataclasses.dataclass(frozen=True, repr=False)(cls)
-        static = tuple(f.name for f in dataclasses.fields(cls) if f.name not in array_fields)
-        cls.array_fields, cls.static_fields = tuple(array_fields), static
-
-        def flatten(layer):
-            return (
-                tuple(getattr(layer, name) for name in array_fields),
-                tuple(getattr(layer, name) for name in static),
-            )
-
-        def unflatten(aux, children):
-            # No validation here: leaves may be tracers or placeholders.
-            layer = object.__new__(cls)
-            for name, value in zip(array_fields + static, tuple(children) + aux):
-                object.__setattr__(layer, name, value)
-            return layer
-
-        jax.tree_util.register_pytree_node(cls, flatten, unflatten)
-        return cls
-
-    return wrap
-
-
-def _float_array(value) -> jax.Array:
-    return jnp.asarray(value, dtype=jnp.float32)
-
-
-class Layer:
-    """Base class; `layer(x)` returns the output for one example x."""
-
-    def __post_init__(self):
-        for name in self.array_fields:
-            object.__setattr__(self, name, _float_array(getattr(self, name)))
-
-    def __repr__(self):
-        arrays = [f"{name}=f32{list(getattr(self, name).shape)}" for name in self.array_fields]
-        static = [f"{name}={getattr(self, name)!r}" for name in self.static_fields]
-        return f"{type(self).__name__}({', '.join(arrays + static)})"
-
-
-class LinearLayer(Layer):
-    """An affine layer x -> linear(x) + offset()."""
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        return self.linear(x) + self.offset()
-
-    def abs_linear(self, x: jax.Array) -> jax.Array:
-        """Returns the linear part with every weight replaced by its absolute value, applied to x."""
-        return self.linear(x)
-
-    def offset(self):
-        """Returns the constant term, broadcastable to the output shape."""
-        return jnp.zeros((), jnp.float32)
-
-
-class Activation(Layer):
-    """An elementwise, monotone non-decreasing function."""
-
-
-@_pytree_layer("weight", "bias")
-class Dense(LinearLayer):
-    """y = weight @ x + bias; weight (out, in), bias (out,)."""
-
-    weight: jax.Array
-    bias: jax.Array
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.weight.ndim != 2 or self.bias.shape != self.weight.shape[:1]:
-            raise ValueError(f"Dense: weight (out, in) and bias (out,), got {self.weight.shape}, {self.bias.shape}")
-
-    def linear(self, x):
-        return self.weight @ x
-
-    def abs_linear(self, x):
-        return jnp.abs(self.weight) @ x
-
-    def offset(self):
-        return self.bias
-
-
-@_pytree_layer("weight", "bias")
-class Conv2d(LinearLayer):
-    """2-D cross-correlation on (C, H, W); weight (O, C, kh, kw), bias (O,), padding ((top, bottom), (left, right))."""
-
-    weight: jax.Array
-    bias: jax.Array
-    stride: tuple[int, int] = (1, 1)
-    padding: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0))
-    dilation: tuple[int, int] = (1, 1)
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.weight.ndim != 4 or self.bias.shape != self.weight.shape[:1]:
-            raise ValueError(f"Conv2d: weight (O, C, kh, kw) and bias (O,), got {self.weight.shape}, {self.bias.shape}")
-        object.__setattr__(self, "stride", tuple(int(s) for s in self.stride))
-        object.__setattr__(self, "padding", tuple(tuple(int(p) for p in pair) for pair in self.padding))
-        object.__setattr__(self, "dilation", tuple(int(d) for d in self.dilation))
-
-    def _conv(self, x, weight):
-        return jax.lax.conv_general_dilated(
-            x[None], weight, self.stride, self.padding, rhs_dilation=self.dilation,
-            dimension_numbers=("NCHW", "OIHW", "NCHW"),
-        )[0]
-
-    def linear(self, x):
-        return self._conv(x, self.weight)
-
-    def abs_linear(self, x):
-        return self._conv(x, jnp.abs(self.weight))
-
-    def offset(self):
-        return self.bias[:, None, None]
-
-
-@_pytree_layer("scale", "shift")
-class Normalization(LinearLayer):
-    """y = scale * x + shift, elementwise (scale, shift broadcast to the activation shape)."""
-
-    scale: jax.Array
-    shift: jax.Array
-
-    def linear(self, x):
-        return self.scale * x
-
-    def abs_linear(self, x):
-        return jnp.abs(self.scale) * x
-
-    def offset(self):
-        return self.shift
-
-
-@_pytree_layer()
-class Flatten(LinearLayer):
-    """Reshapes one example to a vector (row-major, as ONNX Flatten and PyTorch do)."""
-
-    def linear(self, x):
-        return x.reshape(-1)
-
-
-@_pytree_layer()
-class Reshape(LinearLayer):
-    """Reshapes one example to `shape` (row-major)."""
-
-    shape: tuple[int, ...]
-
-    def __post_init__(self):
-        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
-
-    def linear(self, x):
-        return x.reshape(self.shape)
-
-
-@_pytree_layer()
-class ReLU(Activation):
-    """y = max(x, 0)."""
-
-    def __call__(self, x):
-        return jnp.maximum(x, 0.0)
-
-
-@_pytree_layer()
-class LeakyReLU(Activation):
-    """y = x for x >= 0, negative_slope * x otherwise; 0 <= negative_slope <= 1."""
-
-    negative_slope: float = 0.01
-
-    def __post_init__(self):
-        object.__setattr__(self, "negative_slope", float(self.negative_slope))
-        if not 0.0 <= self.negative_slope <= 1.0:
-            raise ValueError(f"LeakyReLU: negative_slope must be in [0, 1], got {self.negative_slope}")
-
-    def __call__(self, x):
-        return jnp.where(x >= 0, x, self.negative_slope * x)
-
-
-@_pytree_layer()
-class Sigmoid(Activation):
-    """y = 1 / (1 + exp(-x))."""
-
-    def __call__(self, x):
-        return jax.nn.sigmoid(x)
-
-
-@_pytree_layer()
-class Tanh(Activation):
-    """y = tanh(x)."""
-
-    def __call__(self, x):
-        return jnp.tanh(x)
-
-
-@_pytree_layer("lower", "upper")
-class Clip(Activation):
-    """y = min(max(x, lower), upper), elementwise; used for NNet input clipping."""
-
-    lower: jax.Array
-    upper: jax.Array
-
-    def __call__(self, x):
-        return jnp.minimum(jnp.maximum(x, self.lower), self.upper)
-
-
-LAYER_TYPES = {cls.__name__: cls for cls in (Dense, Conv2d, Normalization, Flatten, Reshape, ReLU, LeakyReLU, Sigmoid, Tanh, Clip)}
+from guardian.nn.layers import (Activation, Clip, Conv2d, Dense, Elu, Flatten, Layer, LeakyReLU, LinearLayer,
+                                Normalization, ReLU, Reshape, Sigmoid, Softplus, Tanh)
+from guardian.nn.operators import (Add, AveragePool2d, Concat, GlobalAveragePool, MatMul, MaxPool2d, Pad, Sub,
+                                   Transpose)
+
+LAYER_TYPES = {cls.__name__: cls for cls in (
+    Dense, Conv2d, Normalization, Flatten, Reshape, ReLU, LeakyReLU, Sigmoid, Tanh, Clip, Softplus, Elu, MatMul, Transpose,
+    Pad, AveragePool2d, GlobalAveragePool, MaxPool2d, Add, Sub, Concat)}
+LAYER_KINDS = (LinearLayer, Activation, MaxPool2d)
 
 
 def apply_layers(layers: Sequence[Layer], x: jax.Array) -> jax.Array:
@@ -235,46 +35,95 @@ def apply_layers(layers: Sequence[Layer], x: jax.Array) -> jax.Array:
 
 
 def layer_shapes(layers: Sequence[Layer], input_shape: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
-    """Returns the activation shapes: input_shape, then the output shape of each layer."""
+    """Returns the activation shapes of the chain `layers`: input_shape, then the output shape of each layer."""
+    return graph_shapes(layers, chain_inputs(len(layers)), input_shape)
+
+
+def chain_inputs(num_layers: int) -> tuple[tuple[int, ...], ...]:
+    """Returns the `inputs` of a chain of `num_layers` layers: ((0,), (1,), ...)."""
+    return tuple((i,) for i in range(num_layers))
+
+
+def graph_shapes(layers, inputs, input_shape) -> tuple[tuple[int, ...], ...]:
+    """Returns the shape of every node: input_shape, then the output shape of each layer reading `inputs`."""
     shapes = [tuple(input_shape)]
-    for layer in layers:
-        shapes.append(tuple(jax.eval_shape(layer, jax.ShapeDtypeStruct(shapes[-1], jnp.float32)).shape))
+    for layer, sources in zip(layers, inputs):
+        structs = [jax.ShapeDtypeStruct(shapes[j], jnp.float32) for j in sources]
+        shapes.append(tuple(jax.eval_shape(layer, *structs).shape))
     return tuple(shapes)
+
+
+def apply_graph(layers, inputs, x: jax.Array) -> jax.Array:
+    """Returns the last node's value of the graph (`layers` reading `inputs`) for one example x."""
+    values = [x]
+    for layer, sources in zip(layers, inputs):
+        values.append(layer(*(values[j] for j in sources)))
+    return values[-1]
+
+
+def _check_inputs(layers, inputs) -> tuple[tuple[int, ...], ...]:
+    """Returns `inputs` as tuples of ints; raises ValueError unless layer i reads num_inputs earlier nodes (< i + 1)."""
+    if len(inputs) != len(layers):
+        raise ValueError(f"Network: {len(inputs)} input lists for {len(layers)} layers")
+    inputs = tuple(tuple(int(j) for j in sources) for sources in inputs)
+    for i, (layer, sources) in enumerate(zip(layers, inputs)):
+        arity = getattr(layer, "num_inputs", 1)
+        if len(sources) != arity or any(not 0 <= j <= i for j in sources):
+            raise ValueError(f"Network: layer {i} ({type(layer).__name__}) must read {arity} of the nodes 0..{i} "
+                             f"(the input and earlier layers), got {sources}")
+    return inputs
 
 
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass(frozen=True)
 class Network:
-    """A chain of layers taking one example of shape `input_shape` (no batch axis)."""
+    """A graph of layers taking one example of shape `input_shape` (no batch axis); a chain when `inputs` is None.
+
+    inputs[i] are the nodes layer i reads: 0 the network input, j + 1 the output of layer j < i.
+    """
 
     layers: tuple[Layer, ...]
     input_shape: tuple[int, ...]
+    inputs: tuple[tuple[int, ...], ...] | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "layers", tuple(self.layers))
         object.__setattr__(self, "input_shape", tuple(int(s) for s in self.input_shape))
         for layer in self.layers:
-            if not isinstance(layer, (LinearLayer, Activation)):
+            if not isinstance(layer, LAYER_KINDS):
                 raise TypeError(f"Network: {layer!r} is not a guardian.nn layer")
+        inputs = chain_inputs(len(self.layers)) if self.inputs is None else self.inputs
+        object.__setattr__(self, "inputs", _check_inputs(self.layers, inputs))
         try:
-            layer_shapes(self.layers, self.input_shape)
+            graph_shapes(self.layers, self.inputs, self.input_shape)
         except (TypeError, ValueError) as err:
             raise ValueError(f"Network: layer shapes do not chain from input {self.input_shape}: {err}") from err
 
     def tree_flatten(self):
-        return self.layers, self.input_shape
+        return self.layers, (self.input_shape, self.inputs)
 
     @classmethod
     def tree_unflatten(cls, aux, children):
         net = object.__new__(cls)
         object.__setattr__(net, "layers", tuple(children))
-        object.__setattr__(net, "input_shape", aux)
+        object.__setattr__(net, "input_shape", aux[0])
+        object.__setattr__(net, "inputs", aux[1])
         return net
+
+    @property
+    def is_chain(self) -> bool:
+        """Returns whether every layer reads the previous node only."""
+        return self.inputs == chain_inputs(len(self.layers))
+
+    @property
+    def node_shapes(self) -> tuple[tuple[int, ...], ...]:
+        """Returns the shape of every node (input, then each layer's output)."""
+        return graph_shapes(self.layers, self.inputs, self.input_shape)
 
     @property
     def output_shape(self) -> tuple[int, ...]:
         """Returns the output shape of one example."""
-        return layer_shapes(self.layers, self.input_shape)[-1]
+        return self.node_shapes[-1]
 
     @property
     def input_size(self) -> int:
@@ -290,13 +139,17 @@ class Network:
         return forward(self, x)
 
 
+def _apply(net: Network, x: jax.Array) -> jax.Array:
+    return apply_layers(net.layers, x) if net.is_chain else apply_graph(net.layers, net.inputs, x)
+
+
 def forward(net: Network, x: jax.Array) -> jax.Array:
     """Returns the output, shape output_shape for x of shape input_shape, (b, *output_shape) for a batch (b, *input_shape)."""
     x = jnp.asarray(x, dtype=jnp.float32)
     if x.shape == net.input_shape:
-        return apply_layers(net.layers, x)
+        return _apply(net, x)
     if x.shape[1:] == net.input_shape:
-        return jax.vmap(lambda xi: apply_layers(net.layers, xi))(x)
+        return jax.vmap(lambda xi: _apply(net, xi))(x)
     raise ValueError(f"forward: input shape {x.shape} is neither {net.input_shape} nor (batch, *{net.input_shape})")
 
 
