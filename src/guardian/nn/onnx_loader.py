@@ -1,76 +1,118 @@
-"""ONNX -> `Network`: a chain of supported operators, with constants folded into layers.
+"""ONNX -> `Network`: a graph of supported operators, with constants folded into layers.
 
-Supported: Gemm, MatMul (+ Add of a constant, folded into the bias), Conv (2-D, group 1),
-Relu, LeakyRelu, Sigmoid, Tanh, Clip, Flatten (axis 1), Reshape (constant shape),
-Add/Sub/Mul/Div by constants (an elementwise `Normalization`; consecutive ones merge),
-BatchNormalization (folded into a preceding Dense/Conv, else a `Normalization`),
-Identity/Dropout (inference no-ops) and Constant. The graph must be a chain: each operator
-takes the previous one's output and constants. The first input axis is the batch axis.
+Nodes are read in the file's (topological) order; each computed tensor becomes a node of the
+`Network` graph, constants (initializers, `Constant` nodes) become layer parameters. The
+operators are converted by `guardian.nn.onnx_ops` (its `SUPPORTED` list); anything else is refused
+with a ValueError naming the node and operator. An elementwise affine map by constants, or a
+BatchNormalization, right after a Dense/Conv is folded into it when nothing else reads that
+layer's output (else it is a layer of its own).
+
+The batch axis: the first input axis is the batch axis and is dropped (the network maps one
+example), except for inputs of rank 1, and for a column vector (n, 1) that is the right operand of
+a MatMul or Gemm (`W @ x`), which are taken whole. An operator that would mix the batch axis
+into the example (a transpose moving it, `W @ x` on rows) is refused.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import onnx
 from onnx import numpy_helper
 
-from guardian.nn.network import (
-    Clip, Conv2d, Dense, Flatten, LeakyReLU, Network, Normalization, ReLU, Reshape, Sigmoid, Tanh, layer_shapes,
-)
-
-_ACTIVATIONS = {"Relu": lambda attrs: ReLU(), "Sigmoid": lambda attrs: Sigmoid(), "Tanh": lambda attrs: Tanh(),
-                "LeakyRelu": lambda attrs: LeakyReLU(attrs.get("alpha", 0.01))}
-_SUPPORTED = sorted(["Gemm", "MatMul", "Conv", "Clip", "Flatten", "Reshape", "Add", "Sub", "Mul", "Div",
-                     "BatchNormalization", "Identity", "Dropout", "Constant", *_ACTIVATIONS])
+from guardian.nn.network import Conv2d, Dense, Network, Normalization
+from guardian.nn.onnx_ops import CONVERTERS, SUPPORTED, Tensor
 
 
-class _Builder:
-    """Accumulates layers while walking the graph; knows the current per-example shape."""
+class GraphBuilder:
+    """Accumulates layers and their inputs while walking the graph; knows each node's per-example shape.
 
-    def __init__(self, input_shape):
-        self.input_shape = tuple(input_shape)
-        self.layers = []
+    `batched`: whether the ONNX tensors carry a leading batch axis that the network drops.
+    """
+
+    def __init__(self, input_shape, batched: bool, uses: dict):
+        self.layers, self.inputs, self.shapes = [], [], [tuple(input_shape)]
+        self.batched, self.uses = batched, uses
+        self.producer = {}  # node -> the ONNX tensor name its layer produced
 
     @property
-    def shape(self):
-        return layer_shapes(self.layers, self.input_shape)[-1]
+    def input_shape(self):
+        return self.shapes[0]
 
-    def per_example(self, const, what):
-        """Returns `const` without a leading batch axis, checked to broadcast to the current shape."""
-        const = np.asarray(const, dtype=np.float64)
-        if const.ndim == len(self.shape) + 1 and const.shape[0] == 1:
+    def add(self, layer, *sources: Tensor, name: str | None = None) -> Tensor:
+        """Returns the node of `layer` reading `sources`, appended to the graph."""
+        structs = [jax.ShapeDtypeStruct(self.shapes[s.node], jnp.float32) for s in sources]
+        self.layers.append(layer)
+        self.inputs.append(tuple(s.node for s in sources))
+        self.shapes.append(tuple(jax.eval_shape(layer, *structs).shape))
+        node = len(self.layers)
+        self.producer[node] = name
+        return Tensor(node)
+
+    def shape(self, tensor: Tensor) -> tuple[int, ...]:
+        """Returns the per-example shape of `tensor`."""
+        return self.shapes[tensor.node]
+
+    def onnx_rank(self, tensor: Tensor) -> int:
+        """Returns the rank of the ONNX tensor (batch axis included where there is one)."""
+        return len(self.shape(tensor)) + self.batched
+
+    def example_axis(self, axis: int, tensor: Tensor, where: str) -> int:
+        """Returns the per-example axis of the ONNX `axis` of `tensor`; ValueError for the batch axis."""
+        axis = axis + self.onnx_rank(tensor) if axis < 0 else axis
+        if self.batched and axis == 0:
+            raise ValueError(f"{where}: the operation acts on the batch axis (axis 0)")
+        return axis - self.batched
+
+    def per_example(self, const, tensor: Tensor, where: str) -> np.ndarray:
+        """Returns `const` without a leading batch axis, checked to broadcast to the shape of `tensor`."""
+        const, shape = np.asarray(const, dtype=np.float64), self.shape(tensor)
+        if self.batched and const.ndim == len(shape) + 1 and const.shape[0] == 1:
             const = const[0]
-        if np.broadcast_shapes(const.shape, self.shape) != self.shape:
-            raise ValueError(f"{what}: constant of shape {const.shape} does not broadcast to the activation {self.shape}")
+        if np.broadcast_shapes(const.shape, shape) != shape:
+            raise ValueError(f"{where}: constant of shape {const.shape} does not broadcast to the activation {shape}")
         return const
 
-    def affine(self, scale, shift):
-        """Appends y = scale * x + shift, merged into a preceding Normalization, or Dense/Conv bias, where exact."""
-        last = self.layers[-1] if self.layers else None
-        if np.all(scale == 1.0) and isinstance(last, (Dense, Conv2d)):
+    def _foldable(self, tensor: Tensor, name: str, kinds) -> bool:
+        """Returns whether `tensor`'s layer is one of `kinds`, produced as `name`, and read only once."""
+        node = tensor.node
+        return node > 0 and isinstance(self.layers[node - 1], kinds) and self.producer[node] == name \
+            and self.uses.get(name, 0) == 1
+
+    def _replace(self, tensor: Tensor, layer, name: str) -> Tensor:
+        self.layers[tensor.node - 1] = layer
+        self.producer[tensor.node] = name
+        return tensor
+
+    def affine(self, tensor: Tensor, input_name: str, scale, shift, name: str) -> Tensor:
+        """Returns y = scale * x + shift, merged into the Dense/Conv bias or Normalization before it where exact."""
+        if np.all(scale == 1.0) and self._foldable(tensor, input_name, (Dense, Conv2d)):
+            last = self.layers[tensor.node - 1]
             try:
                 bias_shift = np.broadcast_to(shift, np.shape(last.offset())).reshape(-1)
             except ValueError:  # not constant per output channel
                 bias_shift = None
             if bias_shift is not None:
-                self.layers[-1] = type(last)(**{**_fields(last), "bias": np.asarray(last.bias) + bias_shift})
-                return
-        if isinstance(last, Normalization):
-            self.layers[-1] = Normalization(np.asarray(last.scale) * scale, np.asarray(last.shift) * scale + shift)
-            return
-        self.layers.append(Normalization(scale, shift))
+                return self._replace(tensor, type(last)(**{**_fields(last), "bias": np.asarray(last.bias) + bias_shift}),
+                                     name)
+        if self._foldable(tensor, input_name, Normalization):
+            last = self.layers[tensor.node - 1]
+            return self._replace(tensor, Normalization(np.asarray(last.scale) * scale,
+                                                       np.asarray(last.shift) * scale + shift), name)
+        return self.add(Normalization(scale, shift), tensor, name=name)
 
-    def channel_affine(self, scale, shift):
-        """Appends a per-channel (axis 0) affine map, folded into a preceding Dense/Conv."""
-        last = self.layers[-1] if self.layers else None
-        if isinstance(last, (Dense, Conv2d)):
+    def channel_affine(self, tensor: Tensor, input_name: str, scale, shift, name: str) -> Tensor:
+        """Returns a per-channel (axis 0) affine map of `tensor`, folded into the Dense/Conv before it where possible."""
+        if self._foldable(tensor, input_name, (Dense, Conv2d)):
+            last = self.layers[tensor.node - 1]
             weight = np.asarray(last.weight) * scale.reshape((-1,) + (1,) * (last.weight.ndim - 1))
-            self.layers[-1] = type(last)(**{**_fields(last), "weight": weight, "bias": np.asarray(last.bias) * scale + shift})
-            return
-        per_channel = (-1,) + (1,) * (len(self.shape) - 1)
-        self.affine(scale.reshape(per_channel), shift.reshape(per_channel))
+            return self._replace(tensor, type(last)(**{**_fields(last), "weight": weight,
+                                                      "bias": np.asarray(last.bias) * scale + shift}), name)
+        per_channel = (-1,) + (1,) * (len(self.shape(tensor)) - 1)
+        return self.add(Normalization(scale.reshape(per_channel), shift.reshape(per_channel)), tensor, name=name)
 
 
 def _fields(layer):
@@ -81,101 +123,65 @@ def _attributes(node):
     return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
 
 
-def _input_shape(graph, constants):
+def _input(graph, constants):
+    """Returns (name, ONNX dims) of the one non-constant graph input; ValueError unless its dims are static."""
     inputs = [i for i in graph.input if i.name not in constants]
     if len(inputs) != 1:
         raise ValueError(f"ONNX graph must have exactly one (non-constant) input, got {[i.name for i in inputs]}")
     dims = [d.dim_value for d in inputs[0].type.tensor_type.shape.dim]
-    per_example = dims[1:] if len(dims) > 1 else dims
-    if any(d <= 0 for d in per_example):
+    if not dims or any(d <= 0 for d in dims[1:]) or (len(dims) == 1 and dims[0] <= 0):
         raise ValueError(f"ONNX input {inputs[0].name!r} needs static dimensions after the batch axis, got {dims}")
-    return inputs[0].name, tuple(per_example)
+    return inputs[0].name, dims
+
+
+def _is_column_operand(graph, name, dims) -> bool:
+    """Returns whether the input (n, 1) is the right operand of a MatMul/Gemm (a column vector, no batch axis)."""
+    return len(dims) == 2 and dims[1] == 1 and any(
+        node.op_type in ("MatMul", "Gemm") and len(node.input) > 1 and node.input[1] == name for node in graph.node)
+
+
+def _uses(graph) -> dict:
+    """Returns how many times each tensor name is read (by nodes or as a graph output)."""
+    uses = {}
+    for name in [n for node in graph.node for n in node.input if n] + [o.name for o in graph.output]:
+        uses[name] = uses.get(name, 0) + 1
+    return uses
 
 
 def load_onnx(path: str | Path) -> Network:
-    """Returns the `Network` equivalent to the ONNX model at `path`; ValueError names any unsupported node."""
-    model = onnx.load(str(path))
+    """Returns the `Network` equivalent to the ONNX model at `path`; ValueError for a malformed file or an
+    unsupported node (named with its operator)."""
+    try:
+        model = onnx.load(str(path))
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # protobuf raises its own DecodeError
+        raise ValueError(f"{path}: not a valid ONNX file ({type(err).__name__}: {err})") from err
     graph = model.graph
     constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
-    current, input_shape = _input_shape(graph, constants)
-    build = _Builder(input_shape)
+    input_name, dims = _input(graph, constants)
+    batched = len(dims) > 1 and not _is_column_operand(graph, input_name, dims)
+    build = GraphBuilder(dims[1:] if batched else dims, batched, _uses(graph))
+    tensors = {input_name: Tensor(0)}
     for node in graph.node:
         where = f"ONNX node {node.name or node.output[0]!r} ({node.op_type})"
-        attrs = _attributes(node)
-        op = node.op_type
+        attrs, op = _attributes(node), node.op_type
         if op == "Constant":
             constants[node.output[0]] = numpy_helper.to_array(attrs["value"])
             continue
-        present = [name for name in node.input if name]
-        if op in ("Identity", "Dropout") and present[0] in constants:
-            constants[node.output[0]] = constants[present[0]]
+        if op not in SUPPORTED:
+            raise ValueError(f"{where}: unsupported operator {op!r}; supported: {', '.join(SUPPORTED)}")
+        args = [None if not name else tensors[name] if name in tensors else constants.get(name) for name in node.input]
+        missing = [name for name, arg in zip(node.input, args) if name and arg is None]
+        if missing:
+            raise ValueError(f"{where}: inputs {missing} are neither computed before this node nor constants")
+        if op in ("Identity", "Dropout") and not isinstance(args[0], Tensor):
+            constants[node.output[0]] = args[0]
             continue
-        dynamic = [name for name in present if name not in constants]
-        if op not in _SUPPORTED:
-            raise ValueError(f"{where}: unsupported operator {op!r}; supported: {', '.join(_SUPPORTED)}")
-        if dynamic != [current]:
-            raise ValueError(f"{where}: the graph is not a chain of layers (inputs {present}, expected {current!r} and constants)")
-        const = [constants[name] for name in present if name in constants]
-        _convert(build, op, node, attrs, const, present, constants, where)
-        current = node.output[0]
-    if [o.name for o in graph.output] != [current]:
-        raise ValueError(f"ONNX graph outputs {[o.name for o in graph.output]} are not the end of the chain {current!r}")
-    return Network(tuple(build.layers), input_shape)
-
-
-def _convert(build, op, node, attrs, const, present, constants, where):
-    """Appends the layer(s) for one ONNX node to `build`."""
-    if op in _ACTIVATIONS:
-        build.layers.append(_ACTIVATIONS[op](attrs))
-    elif op in ("Identity", "Dropout"):
-        pass
-    elif op == "Gemm":
-        if attrs.get("transA", 0) or present[0] in constants:
-            raise ValueError(f"{where}: only Gemm(x, W, b) without transA is supported")
-        weight = np.asarray(const[0], np.float64)
-        weight = attrs.get("alpha", 1.0) * (weight if attrs.get("transB", 0) else weight.T)
-        out = weight.shape[0]
-        bias = attrs.get("beta", 1.0) * np.broadcast_to(const[1], (1, out)).reshape(out) if len(const) > 1 else np.zeros(out)
-        build.layers.append(Dense(weight, bias))
-    elif op == "MatMul":
-        if present[0] in constants or np.ndim(const[0]) != 2:
-            raise ValueError(f"{where}: only MatMul(x, W) with a constant 2-D W is supported")
-        build.layers.append(Dense(np.asarray(const[0]).T, np.zeros(np.shape(const[0])[1])))
-    elif op == "Conv":
-        weight = np.asarray(const[0])
-        if attrs.get("group", 1) != 1 or weight.ndim != 4 or attrs.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
-            raise ValueError(f"{where}: only 2-D Conv with group=1 and explicit pads is supported")
-        pads = attrs.get("pads", [0, 0, 0, 0])
-        bias = const[1] if len(const) > 1 else np.zeros(weight.shape[0])
-        build.layers.append(Conv2d(weight, bias, tuple(attrs.get("strides", (1, 1))),
-                                   ((pads[0], pads[2]), (pads[1], pads[3])), tuple(attrs.get("dilations", (1, 1)))))
-    elif op in ("Add", "Sub", "Mul", "Div"):
-        value = build.per_example(const[0], where)
-        first = present[0] not in constants  # x op c, else c op x
-        if op == "Add":
-            build.affine(np.ones(()), value)
-        elif op == "Sub":
-            build.affine(np.ones(()) if first else -np.ones(()), -value if first else value)
-        elif op == "Mul":
-            build.affine(value, np.zeros(()))
-        elif first:
-            build.affine(1.0 / value, np.zeros(()))
-        else:
-            raise ValueError(f"{where}: only division by a constant is supported")
-    elif op == "BatchNormalization":
-        gamma, beta, mean, var = (np.asarray(c, np.float64) for c in const[:4])
-        scale = gamma / np.sqrt(var + attrs.get("epsilon", 1e-5))
-        build.channel_affine(scale, beta - mean * scale)
-    elif op == "Clip":
-        names = list(node.input) + ["", ""]
-        low = constants[names[1]] if names[1] else attrs.get("min", -np.inf)
-        high = constants[names[2]] if names[2] else attrs.get("max", np.inf)
-        build.layers.append(Clip(np.broadcast_to(low, build.shape), np.broadcast_to(high, build.shape)))
-    elif op == "Flatten":
-        if attrs.get("axis", 1) != 1:
-            raise ValueError(f"{where}: only Flatten with axis=1 is supported")
-        build.layers.append(Flatten())
-    elif op == "Reshape":
-        target = [int(d) for d in np.asarray(const[0]).reshape(-1)][1:]
-        target = [build.shape[j] if d == 0 else d for j, d in enumerate(target)]
-        build.layers.append(Flatten() if len(target) == 1 else Reshape(tuple(target)))
+        if not any(isinstance(arg, Tensor) for arg in args):
+            raise ValueError(f"{where}: an operator on constants only is not supported (fold it before export)")
+        tensors[node.output[0]] = CONVERTERS[op](build, node, attrs, args, where)
+    outputs = [o.name for o in graph.output]
+    if len(outputs) != 1 or outputs[0] not in tensors or tensors[outputs[0]].node != len(build.layers):
+        raise ValueError(f"ONNX graph outputs {outputs} must be one tensor, computed by the graph's last layer")
+    return Network(tuple(build.layers), build.input_shape, tuple(build.inputs))

@@ -1,4 +1,4 @@
-"""Interval bound propagation (IBP): output box of a network over an input box, layer by layer."""
+"""Interval bound propagation (IBP): output box of a network over an input box, node by node of its graph."""
 
 from __future__ import annotations
 
@@ -17,19 +17,34 @@ def input_bounds(net: Network, box: Box) -> tuple[jax.Array, jax.Array]:
 
 
 def interval_step(layer, lower: jax.Array, upper: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Returns the (lower, upper) bounds of `layer`'s output over its input box [lower, upper].
+    """Returns the (lower, upper) bounds of a one-input `layer`'s output over its input box [lower, upper]."""
+    return interval_rule(layer, [(lower, upper)])
 
-    Affine layers use the center/radius form (as auto_LiRPA does); activations are monotone
-    non-decreasing, so their interval is [f(lower), f(upper)] exactly.
+
+def interval_rule(layer, bounds) -> tuple[jax.Array, jax.Array]:
+    """Returns the (lower, upper) bounds of `layer`'s output over the product of its input boxes `bounds`
+    [(lower, upper), ...], one per input.
+
+    Affine layers use the center/radius form (as auto_LiRPA does); activations and max pooling are
+    monotone non-decreasing, so their interval is [f(lower), f(upper)] exactly.
     """
     if isinstance(layer, LinearLayer):
-        center, radius = 0.5 * (upper + lower), 0.5 * (upper - lower)
+        centers = [0.5 * (upper + lower) for lower, upper in bounds]
+        radii = [0.5 * (upper - lower) for lower, upper in bounds]
         if isinstance(layer, Dense):  # row-vector products, so that a vmapped batch comes out batch-major
-            mid, dev = center @ layer.weight.T + layer.bias, radius @ jnp.abs(layer.weight).T
+            mid, dev = centers[0] @ layer.weight.T + layer.bias, radii[0] @ jnp.abs(layer.weight).T
         else:
-            mid, dev = layer(center), layer.abs_linear(radius)
+            mid, dev = layer(*centers), layer.abs_linear(*radii)
         return mid - dev, mid + dev
-    return layer(lower), layer(upper)
+    return layer(*(lower for lower, _ in bounds)), layer(*(upper for _, upper in bounds))
+
+
+def node_intervals(net: Network, lower: jax.Array, upper: jax.Array) -> list:
+    """Returns the IBP (lower, upper) of every node of `net` (input first) over the input box [lower, upper]."""
+    nodes = [(lower, upper)]
+    for layer, sources in zip(net.layers, net.inputs):
+        nodes.append(interval_rule(layer, [nodes[j] for j in sources]))
+    return nodes
 
 
 def ibp_bounds(net: Network, box: Box) -> Box:
@@ -37,7 +52,5 @@ def ibp_bounds(net: Network, box: Box) -> Box:
 
     Jit-able; for a batch of boxes use `jax.vmap(ibp_bounds, in_axes=(None, 0))`.
     """
-    lower, upper = input_bounds(net, box)
-    for layer in net.layers:
-        lower, upper = interval_step(layer, lower, upper)
+    lower, upper = node_intervals(net, *input_bounds(net, box))[-1]
     return Box.tree_unflatten(None, (lower.reshape(-1), upper.reshape(-1)))

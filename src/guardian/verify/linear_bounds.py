@@ -1,0 +1,56 @@
+"""The algebra of linear bounds in a backward pass: coefficients mapped back through linear layers, contracted
+with constants, and the stacked (lower, upper) sign convention."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from guardian.nn.network import Dense, Flatten, LinearLayer, Normalization, Pad, Reshape, Transpose
+
+
+def transpose_inputs(layer, in_shapes, out_ndim: int, coeffs) -> list:
+    """Returns coeffs (*lead, *out_shape) mapped back through the linear part of `layer`, one (*lead, *in_shape)
+    per input of shape in_shapes[j]."""
+    if isinstance(layer, Dense):
+        return [coeffs @ layer.weight]
+    lead = coeffs.shape[: coeffs.ndim - out_ndim]
+    back = jax.linear_transpose(layer.linear, *(jax.ShapeDtypeStruct(shape, coeffs.dtype) for shape in in_shapes))
+    flat = coeffs.reshape((-1,) + coeffs.shape[len(lead):])
+    parts = jax.vmap(back)(flat)
+    return [part.reshape(lead + tuple(shape)) for part, shape in zip(parts, in_shapes)]
+
+
+def transpose(layer, in_shape, coeffs):
+    """Returns coeffs (*lead, *out_shape) of a one-input `layer` mapped back through its linear part: (*lead, *in_shape)."""
+    out_ndim = len(jax.eval_shape(layer, jax.ShapeDtypeStruct(in_shape, jnp.float32)).shape)
+    return transpose_inputs(layer, [in_shape], out_ndim, coeffs)[0]
+
+
+def contract(coeffs, values, ndim):
+    """Returns the sum over the trailing `ndim` axes of coeffs (*lead, *shape) * values (broadcast): (*lead,)."""
+    return jnp.tensordot(coeffs, jnp.broadcast_to(values, coeffs.shape[coeffs.ndim - ndim:]), axes=ndim)
+
+
+def identity(shape):
+    """Returns the identity map on `shape` as coefficients (size, *shape)."""
+    size = math.prod(shape)
+    return jnp.eye(size, dtype=jnp.float32).reshape((size,) + tuple(shape))
+
+
+def signed_magnitude(coeffs):
+    """Returns |coeffs| for stacked (lower, upper) coefficients (2, ...), negated in the upper bound."""
+    return jnp.array([1.0, -1.0], jnp.float32).reshape((2,) + (1,) * (coeffs.ndim - 1)) * jnp.abs(coeffs)
+
+
+def interval_exact(layers) -> bool:
+    """Returns whether interval arithmetic gives the exact bounds of `layers`' output over a box.
+
+    True for linear layers of which at most one mixes coordinates (Dense, Conv2d, pooling, ...): before it
+    the set is still a box, after it each coordinate is mapped on its own. CROWN's backward
+    pass through such a chain gives the same bounds.
+    """
+    return all(isinstance(layer, LinearLayer) for layer in layers) and sum(
+        not isinstance(layer, (Normalization, Flatten, Reshape, Pad, Transpose)) for layer in layers) <= 1
