@@ -7,8 +7,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from guardian.nn import (Clip, Conv2d, Dense, Flatten, LeakyReLU, Network, Normalization, ReLU, Reshape, Sigmoid, Tanh,
-                         forward_flat)
+from guardian.nn import (Clip, Conv2d, Dense, Elu, Flatten, LeakyReLU, Network, Normalization, ReLU, Reshape, Sigmoid,
+                         Softplus, Tanh, forward_flat)
 from guardian.sets import Box
 from guardian.verify import crown_bounds, ibp_bounds
 from guardian.verify.crown import RELAXATIONS
@@ -149,7 +149,7 @@ def test_network_without_activations_gets_the_exact_range():
     np.testing.assert_allclose(box.upper, mid + dev, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("layer", [ReLU(), LeakyReLU(0.2), Sigmoid(), Tanh()], ids=repr)
+@pytest.mark.parametrize("layer", [ReLU(), LeakyReLU(0.2), Sigmoid(), Tanh(), Softplus(), Elu(0.7), Elu(1.0)], ids=repr)
 def test_relaxations_enclose_the_activation(layer):
     key = jax.random.PRNGKey(0)
     ends = 6.0 * jax.random.normal(key, (2, 2000))

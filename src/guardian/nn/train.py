@@ -54,7 +54,7 @@ def _trainable_labels(net: Network) -> Network:
     """Returns a pytree like `net` labelling each leaf "train", or "frozen" for normalization and clip layers."""
     labels = [jax.tree.map(lambda _: "frozen" if isinstance(layer, (Normalization, Clip)) else "train", layer)
               for layer in net.layers]
-    return Network.tree_unflatten(net.input_shape, labels)
+    return Network.tree_unflatten(net.tree_flatten()[1], labels)
 
 
 def train_regression(net: Network, inputs, targets, *, steps: int, batch_size: int, learning_rate: float,

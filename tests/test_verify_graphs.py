@@ -1,0 +1,117 @@
+"""CROWN and IBP on graphs: sound on every ONNX test model (samples and PGD), CROWN's chain result on chains,
+max pooling's relaxation valid, and the tight methods refusing what they cannot bound."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import onnx
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import guardian.nn as gnn
+from guardian.nn import AveragePool2d, Conv2d, Dense, Flatten, MaxPool2d, Network, Pad, ReLU, forward_flat
+from guardian.sets import Box
+from guardian.verify import CrownBounder, crown_bounds, ibp_bounds, output_bounds
+from guardian.verify.graph_crown import graph_crown_bounds
+from guardian.verify.relaxations import max_pool_relaxation
+from onnx_models import MODELS
+from test_verify_soundness import LAYER_ORDERS, _check, _cnn, _mlp
+
+
+def _load(tmp_path, name, seed):
+    path = tmp_path / f"{name}.onnx"
+    onnx.save(MODELS[name](seed)[0], path)
+    return gnn.load(path)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+@settings(max_examples=3, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow,
+                                                                                   HealthCheck.function_scoped_fixture])
+@given(radius=st.floats(0.005, 1.0), seed=st.integers(0, 2**16))
+def test_graph_outputs_stay_in_bounds(tmp_path, name, radius, seed):
+    net = _load(tmp_path, name, seed)
+    center = jax.random.normal(jax.random.PRNGKey(seed), (net.input_size,))
+    _check(net, center, radius * jnp.ones(net.input_size), seed)
+
+
+CHAINS = {"mlp_relu": lambda k: _mlp(k, [3, 16, 16, 2], "relu"), "mlp_tanh": lambda k: _mlp(k, [2, 8, 8, 3], "tanh"),
+          "cnn_leaky": lambda k: _cnn(k, "leaky_relu"),
+          **{order: (lambda k, order=order: Network(LAYER_ORDERS[order](jax.random.split(k, 3)), (3,)))
+             for order in ("normalization_first", "clip_inside", "activations_back_to_back_and_last")}}
+
+
+@pytest.mark.parametrize("name", sorted(CHAINS))
+def test_graph_crown_on_a_chain_is_crown(name):
+    key = jax.random.PRNGKey(4)
+    net = CHAINS[name](key)
+    center = jax.random.uniform(jax.random.fold_in(key, 1), (net.input_size,))
+    box = Box(center - 0.1, center + 0.1)
+    chain, graph = crown_bounds(net, box), jax.jit(graph_crown_bounds)(net, box)
+    scale = 1.0 + float(np.abs(np.asarray(chain.upper)).max())
+    np.testing.assert_allclose(graph.lower, chain.lower, rtol=1e-4, atol=1e-4 * scale)
+    np.testing.assert_allclose(graph.upper, chain.upper, rtol=1e-4, atol=1e-4 * scale)
+
+
+def test_a_skip_connection_sums_both_branches_exactly():
+    """y = W2 relu(W1 x) + x with every ReLU active on the box: an affine map, whose range CROWN gets exactly."""
+    key = jax.random.PRNGKey(5)
+    w1, w2 = jax.random.normal(key, (4, 3)), jax.random.normal(jax.random.fold_in(key, 1), (3, 4))
+    net = Network((Dense(w1, 10.0 * jnp.ones(4)), ReLU(), Dense(w2, jnp.zeros(3)), gnn.Add()), (3,),
+                  ((0,), (1,), (2,), (3, 0)))
+    center, radius = jnp.array([0.1, -0.2, 0.3]), jnp.array([0.05, 0.1, 0.02])
+    linear = w2 @ w1 + jnp.eye(3)
+    mid, dev = forward_flat(net, center), jnp.abs(linear) @ radius
+    box = crown_bounds(net, Box(center - radius, center + radius))
+    np.testing.assert_allclose(box.lower, mid - dev, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(box.upper, mid + dev, rtol=1e-5, atol=1e-5)
+    ibp = ibp_bounds(net, Box(center - radius, center + radius))
+    assert np.all(np.asarray(ibp.width) >= np.asarray(box.width) - 1e-6)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**16), width=st.floats(1e-4, 3.0), kernel=st.sampled_from([(2, 2), (3, 3), (2, 3)]),
+       stride=st.sampled_from([(1, 1), (2, 2)]), pad=st.integers(0, 1))
+def test_max_pool_relaxation_encloses_the_max(seed, width, kernel, stride, pad):
+    layer = MaxPool2d(kernel, stride, ((pad, pad), (pad, pad)))
+    keys = jax.random.split(jax.random.PRNGKey(seed), 3)
+    lower = jax.random.normal(keys[0], (2, 5, 6))
+    upper = lower + width * jax.random.uniform(keys[1], lower.shape)
+    selection, (lower_slope, lower_intercept, upper_slope, upper_intercept) = max_pool_relaxation(layer, lower, upper)
+    x = lower + (upper - lower) * jax.random.uniform(keys[2], (256,) + lower.shape)
+    x = x.at[0].set(lower).at[1].set(upper)
+    y = jax.vmap(layer)(x)
+    chosen = x.reshape(x.shape[0], -1)[:, selection.reshape(-1)].reshape(y.shape)
+    assert np.all(lower_slope * chosen + lower_intercept <= y + 1e-6)
+    assert np.all(upper_slope * chosen + upper_intercept >= y - 1e-6)
+
+
+def test_tight_methods_work_on_pooling_chains_and_refuse_graphs(tmp_path):
+    key = jax.random.PRNGKey(6)
+    pooled = Network((Pad(((0, 0), (1, 1), (0, 1)), 0.2, (1, 4, 4)),
+                      Conv2d(jax.random.normal(key, (2, 1, 3, 3)), jnp.zeros(2)), ReLU(),
+                      AveragePool2d((2, 2), (1, 1)), Flatten(), Dense(jax.random.normal(key, (2, 2 * 3 * 2)), jnp.zeros(2))),
+                     (1, 4, 4))
+    box = Box(-0.1 * jnp.ones(16), 0.1 * jnp.ones(16))
+    crown = crown_bounds(pooled, box)
+    for method in ("alpha-crown", "bab", "milp"):
+        tight = output_bounds(pooled, box, method)
+        assert np.all(np.asarray(tight.lower) >= np.asarray(crown.lower) - 1e-4), method
+        assert np.all(np.asarray(tight.upper) <= np.asarray(crown.upper) + 1e-4), method
+    for name, what in (("residual_cnn", "a graph"), ("max_pool_cnn", "MaxPool2d")):
+        net = _load(tmp_path, name, 0)
+        flat = Box(-jnp.ones(net.input_size), jnp.ones(net.input_size))
+        for method in ("alpha-crown", "bab", "milp"):
+            with pytest.raises(ValueError, match=f"needs a chain of linear layers.*{what}.*'crown' and 'ibp'"):
+                output_bounds(net, flat, method)
+
+
+def test_bounder_on_a_residual_network_jits_and_vmaps(tmp_path):
+    net = _load(tmp_path, "residual_cnn", 1)
+    bounder = CrownBounder(net, jnp.full((2,), 0.01))
+    observations = jax.random.uniform(jax.random.PRNGKey(7), (4, net.input_size))
+    boxes = jax.jit(jax.vmap(bounder.bounds, in_axes=(0, None)))(observations, 0.02)
+    single = bounder.bounds(observations[2], 0.02)
+    np.testing.assert_allclose(boxes.lower[2], single.lower, rtol=1e-5, atol=1e-5)
+    estimates = jax.vmap(bounder.estimate)(observations)
+    assert np.all(np.asarray(boxes.lower) <= np.asarray(estimates)) and np.all(np.asarray(estimates) <= np.asarray(boxes.upper))
