@@ -1,8 +1,11 @@
 """Latency and throughput of jitted CROWN: `python benchmarks/bench_verify.py [out.json] [--async-dispatch]`.
 
 Measures the median latency of one jitted CROWN call (network weights closed over, as in
-`CrownBounder`) for the 12-input 2x256 ReLU MLP and TinyTaxiNet, and the throughput of a
-vmapped batch of 1,000 boxes; writes the numbers and machine info as JSON
+`CrownBounder`) for the 12-input 2x256 ReLU MLP and TinyTaxiNet (chains: CROWN's fast path),
+and for two graphs built here on a 1x16x16 image (random weights, seed 0): a residual CNN (a
+stride-2 conv stem, one residual block, global average pooling) and a pooling CNN (conv, max
+pool, conv, average pool); and the throughput of a vmapped batch of boxes (1,000; 100 for the
+CNNs, whose backward passes carry 256 x 1,024 coefficients per box); writes the numbers and machine info as JSON
 (default benchmarks/out/verify.json). JAX runs with synchronous CPU dispatch, as the `guardian`
 command does (`guardian.runtime.use_synchronous_dispatch`); `--async-dispatch` keeps JAX's default.
 """
@@ -27,26 +30,50 @@ from guardian.verify import crown_bounds
 
 REFERENCE = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "nnv"
 NETWORKS = {"relu_mlp_12x256": "relu_mlp_12x256_0.onnx", "tiny_taxinet": "tiny_taxinet.onnx"}
-EPS, BATCH, SINGLE_CALLS, BATCH_CALLS = 0.01, 1000, 3000, 30
+EPS, BATCH, CNN_BATCH, SINGLE_CALLS, BATCH_CALLS = 0.01, 1000, 100, 3000, 30
 
 
-def bench_network(net: gnn.Network) -> dict:
+def _conv(key, out_channels, in_channels, stride=1):
+    weight = jax.random.normal(key, (out_channels, in_channels, 3, 3)) * np.sqrt(2.0 / (9 * in_channels))
+    return gnn.Conv2d(weight, 0.1 * jax.random.normal(jax.random.fold_in(key, 1), (out_channels,)), (stride, stride),
+                      ((1, 1), (1, 1)))
+
+
+def residual_cnn(key) -> gnn.Network:
+    """Returns stem conv (4 channels, stride 2) -> ReLU -> [conv -> ReLU -> conv] + skip -> ReLU -> global mean -> dense 2."""
+    keys = jax.random.split(key, 4)
+    layers = (_conv(keys[0], 4, 1, 2), gnn.ReLU(), _conv(keys[1], 4, 4), gnn.ReLU(), _conv(keys[2], 4, 4), gnn.Add(),
+              gnn.ReLU(), gnn.GlobalAveragePool(), gnn.Flatten(), gnn.Dense(jax.random.normal(keys[3], (2, 4)), jnp.zeros(2)))
+    inputs = ((0,), (1,), (2,), (3,), (4,), (5, 2), (6,), (7,), (8,), (9,))
+    return gnn.Network(layers, (1, 16, 16), inputs)
+
+
+def pooling_cnn(key) -> gnn.Network:
+    """Returns conv (4 channels) -> ReLU -> max pool 2x2 -> conv -> ReLU -> average pool 2x2 -> dense 2."""
+    keys = jax.random.split(key, 3)
+    layers = (_conv(keys[0], 4, 1), gnn.ReLU(), gnn.MaxPool2d((2, 2), (2, 2)), _conv(keys[1], 4, 4), gnn.ReLU(),
+              gnn.AveragePool2d((2, 2), (2, 2)), gnn.Flatten(),
+              gnn.Dense(jax.random.normal(keys[2], (2, 64)) / 8.0, jnp.zeros(2)))
+    return gnn.Network(layers, (1, 16, 16))
+
+
+def bench_network(net: gnn.Network, batch: int = BATCH) -> dict:
     """Returns single-call latency (us) and batched throughput (boxes/s) of jitted CROWN for `net`."""
     def bounds(lower, upper):
         box = crown_bounds(net, Box.tree_unflatten(None, (lower, upper)))
         return box.lower, box.upper
 
     single, batched = jax.jit(bounds), jax.jit(jax.vmap(bounds))
-    centers = jax.random.uniform(jax.random.PRNGKey(0), (BATCH, net.input_size), jnp.float32)
+    centers = jax.random.uniform(jax.random.PRNGKey(0), (batch, net.input_size), jnp.float32)
     times = call_times(single, centers[0] - EPS, centers[0] + EPS, repeats=SINGLE_CALLS, warmup=10)
     batch_times = call_times(batched, centers - EPS, centers + EPS, repeats=BATCH_CALLS, warmup=10)
     return {
         "single_call_median_us": float(np.median(times) * 1e6),
         "single_call_p10_us": float(np.percentile(times, 10) * 1e6),
         "single_call_p90_us": float(np.percentile(times, 90) * 1e6),
-        "batch_size": BATCH,
+        "batch_size": batch,
         "batch_median_ms": float(np.median(batch_times) * 1e3),
-        "batch_boxes_per_s": float(BATCH / np.median(batch_times)),
+        "batch_boxes_per_s": float(batch / np.median(batch_times)),
         "eps": EPS,
     }
 
@@ -58,6 +85,8 @@ def main(argv: list[str]) -> None:
         use_synchronous_dispatch()
     out = Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parent / "out" / "verify.json"
     results = {name: bench_network(gnn.load(REFERENCE / file)) for name, file in NETWORKS.items()}
+    for name, build in (("residual_cnn_16x16", residual_cnn), ("pooling_cnn_16x16", pooling_cnn)):
+        results[name] = bench_network(build(jax.random.PRNGKey(0)), CNN_BATCH)
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     report = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),

@@ -87,20 +87,23 @@ def residual_cnn(seed):
 
 
 def shared_batch_norm(seed):
-    """BatchNormalization on the input (standalone) and after a Conv whose output is read twice (not folded)."""
+    """Mul, Div, Sub by constants, BatchNormalization standalone and after a Conv whose output is read twice (not folded)."""
     rng = np.random.default_rng(seed)
-    nodes = [_bn_node("bn0", "x", "n0"), helper.make_node("Conv", ["n0", "w", "b"], ["c"], name="conv"),
+    nodes = [helper.make_node("Mul", ["x", "scale"], ["x1"], name="mul"), helper.make_node("Div", ["x1", "std"], ["x2"], name="div"),
+             helper.make_node("Sub", ["shift", "x2"], ["x3"], name="sub_from_constant"),
+             _bn_node("bn0", "x3", "n0"), helper.make_node("Conv", ["n0", "w", "b"], ["c"], name="conv"),
              _bn_node("bn1", "c", "n1"), helper.make_node("Sub", ["c", "n1"], ["d"], name="sub"),
              helper.make_node("Flatten", ["d"], ["f"], axis=1, name="flatten"),
              helper.make_node("Gemm", ["f", "w2", "b2"], ["y"], transB=1, name="gemm")]
-    inits = [*_batch_norm(rng, "bn0", 2), _const("w", rng.normal(size=(2, 2, 2, 2))), _const("b", rng.normal(size=2)),
+    inits = [_const("scale", rng.uniform(0.5, 2, (2, 1, 1))), _const("std", rng.uniform(0.5, 2, (1, 2, 1, 1))),
+             _const("shift", rng.normal(size=(2, 4, 4))), *_batch_norm(rng, "bn0", 2), _const("w", rng.normal(size=(2, 2, 2, 2))), _const("b", rng.normal(size=2)),
              *_batch_norm(rng, "bn1", 2), _const("w2", rng.normal(size=(2, 2 * 3 * 3)) * 0.3),
              _const("b2", rng.normal(size=2))]
     return _model(nodes, inits, ["N", 2, 4, 4], ["N", 2]), (2, 4, 4)
 
 
 def branches_and_joins(seed):
-    """Two branches (LeakyRelu, Elu, Softplus) joined by Concat and Sub, then MatMul + Add and Sigmoid."""
+    """Two branches (LeakyRelu, Elu, Softplus) joined by Concat and Sub, Dropout, MatMul + a Constant, Sigmoid, Identity."""
     rng = np.random.default_rng(seed)
     nodes = [helper.make_node("Gemm", ["x", "wa", "ba"], ["ga"], transB=1, name="gemm_a"),
              helper.make_node("LeakyRelu", ["ga"], ["a"], alpha=0.1, name="leaky"),
@@ -108,13 +111,17 @@ def branches_and_joins(seed):
              helper.make_node("Elu", ["gb"], ["b"], alpha=0.7, name="elu"),
              helper.make_node("Softplus", ["a"], ["sa"], name="softplus"),
              helper.make_node("Sub", ["sa", "b"], ["d"], name="sub"),
-             helper.make_node("Concat", ["a", "d", "b"], ["c"], axis=1, name="concat"),
+             helper.make_node("Concat", ["a", "d", "b"], ["c0"], axis=1, name="concat"),
+             helper.make_node("Dropout", ["c0"], ["c"], name="dropout"),
              helper.make_node("MatMul", ["c", "w"], ["m"], name="matmul"),
+             helper.make_node("Constant", [], ["bias"], value=numpy_helper.from_array(
+                 rng.normal(size=2).astype(np.float32), "bias_value"), name="constant"),
              helper.make_node("Add", ["m", "bias"], ["o"], name="add"),
-             helper.make_node("Sigmoid", ["o"], ["y"], name="sigmoid")]
+             helper.make_node("Sigmoid", ["o"], ["s"], name="sigmoid"),
+             helper.make_node("Identity", ["s"], ["y"], name="identity")]
     inits = [_const("wa", rng.normal(size=(4, 3))), _const("ba", rng.normal(size=4)),
              _const("wb", rng.normal(size=(3, 4))), _const("bb", rng.normal(size=4)),
-             _const("w", rng.normal(size=(12, 2)) * 0.5), _const("bias", rng.normal(size=2))]
+             _const("w", rng.normal(size=(12, 2)) * 0.5)]
     return _model(nodes, inits, ["N", 3], ["N", 2]), (3,)
 
 

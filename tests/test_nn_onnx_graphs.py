@@ -47,6 +47,7 @@ def test_graph_structure_of_the_residual_and_pooling_models(tmp_path):
     assert pooling.is_chain and isinstance(pooling.layers[2], MaxPool2d) and len(pooling.layers) == 6  # BN folded
     shared = _load(tmp_path, MODELS["shared_batch_norm"](0)[0])
     assert [type(layer).__name__ for layer in shared.layers][:4] == ["Normalization", "Conv2d", "Normalization", "Sub"]
+    assert shared.inputs[3] == (2, 3)  # Sub(c, bn(c)): the conv's output is read twice, so bn1 is not folded
     padded = _load(tmp_path, MODELS["pad_average_pool_cnn"](0)[0])
     assert isinstance(padded.layers[0], Pad) and padded.layers[0].value == 0.5
     joins = _load(tmp_path, MODELS["branches_and_joins"](0)[0])

@@ -10,7 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import guardian.nn as gnn
-from guardian.nn import AveragePool2d, Conv2d, Dense, Flatten, MaxPool2d, Network, Pad, ReLU, forward_flat
+from guardian.nn import (AveragePool2d, Conv2d, Dense, Flatten, GlobalAveragePool, MaxPool2d, Network, Pad, ReLU,
+                         forward_flat)
 from guardian.sets import Box
 from guardian.verify import CrownBounder, crown_bounds, ibp_bounds, output_bounds
 from guardian.verify.graph_crown import graph_crown_bounds
@@ -47,7 +48,7 @@ def test_graph_crown_on_a_chain_is_crown(name):
     net = CHAINS[name](key)
     center = jax.random.uniform(jax.random.fold_in(key, 1), (net.input_size,))
     box = Box(center - 0.1, center + 0.1)
-    chain, graph = crown_bounds(net, box), jax.jit(graph_crown_bounds)(net, box)
+    chain, graph = jax.jit(crown_bounds)(net, box), jax.jit(graph_crown_bounds)(net, box)
     scale = 1.0 + float(np.abs(np.asarray(chain.upper)).max())
     np.testing.assert_allclose(graph.lower, chain.lower, rtol=1e-4, atol=1e-4 * scale)
     np.testing.assert_allclose(graph.upper, chain.upper, rtol=1e-4, atol=1e-4 * scale)
@@ -69,41 +70,72 @@ def test_a_skip_connection_sums_both_branches_exactly():
     assert np.all(np.asarray(ibp.width) >= np.asarray(box.width) - 1e-6)
 
 
-@settings(max_examples=30, deadline=None, derandomize=True)
-@given(seed=st.integers(0, 2**16), width=st.floats(1e-4, 3.0), kernel=st.sampled_from([(2, 2), (3, 3), (2, 3)]),
-       stride=st.sampled_from([(1, 1), (2, 2)]), pad=st.integers(0, 1))
-def test_max_pool_relaxation_encloses_the_max(seed, width, kernel, stride, pad):
-    layer = MaxPool2d(kernel, stride, ((pad, pad), (pad, pad)))
-    keys = jax.random.split(jax.random.PRNGKey(seed), 3)
-    lower = jax.random.normal(keys[0], (2, 5, 6))
-    upper = lower + width * jax.random.uniform(keys[1], lower.shape)
+@jax.jit
+def _relaxation_gaps(layer, lower, upper, key):
+    """Returns (max pool - lower line, upper line - max pool) at random points and both corners of [lower, upper]."""
     selection, (lower_slope, lower_intercept, upper_slope, upper_intercept) = max_pool_relaxation(layer, lower, upper)
-    x = lower + (upper - lower) * jax.random.uniform(keys[2], (256,) + lower.shape)
+    x = lower + (upper - lower) * jax.random.uniform(key, (256,) + lower.shape)
     x = x.at[0].set(lower).at[1].set(upper)
     y = jax.vmap(layer)(x)
     chosen = x.reshape(x.shape[0], -1)[:, selection.reshape(-1)].reshape(y.shape)
-    assert np.all(lower_slope * chosen + lower_intercept <= y + 1e-6)
-    assert np.all(upper_slope * chosen + upper_intercept >= y - 1e-6)
+    return y - (lower_slope * chosen + lower_intercept), upper_slope * chosen + upper_intercept - y
 
 
-def test_tight_methods_work_on_pooling_chains_and_refuse_graphs(tmp_path):
-    key = jax.random.PRNGKey(6)
-    pooled = Network((Pad(((0, 0), (1, 1), (0, 1)), 0.2, (1, 4, 4)),
-                      Conv2d(jax.random.normal(key, (2, 1, 3, 3)), jnp.zeros(2)), ReLU(),
-                      AveragePool2d((2, 2), (1, 1)), Flatten(), Dense(jax.random.normal(key, (2, 2 * 3 * 2)), jnp.zeros(2))),
-                     (1, 4, 4))
-    box = Box(-0.1 * jnp.ones(16), 0.1 * jnp.ones(16))
-    crown = crown_bounds(pooled, box)
-    for method in ("alpha-crown", "bab", "milp"):
-        tight = output_bounds(pooled, box, method)
+@pytest.mark.parametrize("kernel, stride, pad", [((2, 2), (2, 2), 0), ((3, 3), (2, 2), 1), ((2, 3), (1, 1), 1)])
+@settings(max_examples=10, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**16), width=st.floats(1e-4, 3.0))
+def test_max_pool_relaxation_encloses_the_max(kernel, stride, pad, seed, width):
+    keys = jax.random.split(jax.random.PRNGKey(seed), 3)
+    lower = jax.random.normal(keys[0], (2, 5, 6))
+    upper = lower + width * jax.random.uniform(keys[1], lower.shape)
+    below, above = _relaxation_gaps(MaxPool2d(kernel, stride, ((pad, pad), (pad, pad))), lower, upper, keys[2])
+    assert np.all(np.asarray(below) >= -1e-6) and np.all(np.asarray(above) >= -1e-6)
+
+
+def _global_pool_chain(key):
+    return Network((Conv2d(jax.random.normal(key, (3, 1, 3, 3)), jnp.zeros(3)), ReLU(), GlobalAveragePool(), Flatten(),
+                    Dense(jax.random.normal(key, (2, 3)), jnp.zeros(2))), (1, 4, 4))
+
+
+def _pad_pool_chain(key):
+    return Network((Pad(((0, 0), (1, 1), (0, 1)), 0.2, (1, 4, 4)), Conv2d(jax.random.normal(key, (2, 1, 3, 3)), jnp.zeros(2)),
+                    ReLU(), AveragePool2d((2, 2), (1, 1)), Flatten(), Dense(jax.random.normal(key, (2, 12)), jnp.zeros(2))),
+                   (1, 4, 4))
+
+
+def _tight_within_crown_and_sound(net, methods):
+    center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
+    box = Box(center - 0.05, center + 0.05)
+    crown = jax.jit(crown_bounds)(net, box)
+    outputs = np.asarray(forward_flat(net, box.sample(jax.random.PRNGKey(9), 512)))
+    for method in methods:
+        bound = (lambda b: output_bounds(net, b, method)) if method == "milp" else jax.jit(
+            lambda b, method=method: output_bounds(net, b, method))
+        tight = bound(box)
         assert np.all(np.asarray(tight.lower) >= np.asarray(crown.lower) - 1e-4), method
         assert np.all(np.asarray(tight.upper) <= np.asarray(crown.upper) + 1e-4), method
+        assert np.all(outputs >= np.asarray(tight.lower) - 1e-4) and np.all(outputs <= np.asarray(tight.upper) + 1e-4)
+
+
+def test_alpha_crown_on_pooling_chains_and_tight_methods_refuse_graphs(tmp_path):
+    _tight_within_crown_and_sound(_pad_pool_chain(jax.random.PRNGKey(6)), ("alpha-crown",))
+    _tight_within_crown_and_sound(_load(tmp_path, "weight_first_matmul", 0), ("alpha-crown",))
     for name, what in (("residual_cnn", "a graph"), ("max_pool_cnn", "MaxPool2d")):
         net = _load(tmp_path, name, 0)
         flat = Box(-jnp.ones(net.input_size), jnp.ones(net.input_size))
         for method in ("alpha-crown", "bab", "milp"):
             with pytest.raises(ValueError, match=f"needs a chain of linear layers.*{what}.*'crown' and 'ibp'"):
                 output_bounds(net, flat, method)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pad_pool", "global_pool", "pad_average_pool_cnn", "weight_first_matmul"])
+def test_bab_and_milp_on_pooling_and_matmul_chains(tmp_path, name):
+    chains = {"pad_pool": lambda: _pad_pool_chain(jax.random.PRNGKey(6)),
+              "global_pool": lambda: _global_pool_chain(jax.random.PRNGKey(7)),
+              "pad_average_pool_cnn": lambda: _load(tmp_path, "pad_average_pool_cnn", 0),
+              "weight_first_matmul": lambda: _load(tmp_path, "weight_first_matmul", 0)}
+    _tight_within_crown_and_sound(chains[name](), ("bab",) if name == "weight_first_matmul" else ("bab", "milp"))
 
 
 def test_bounder_on_a_residual_network_jits_and_vmaps(tmp_path):

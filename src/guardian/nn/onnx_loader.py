@@ -112,7 +112,7 @@ class GraphBuilder:
             return self._replace(tensor, type(last)(**{**_fields(last), "weight": weight,
                                                       "bias": np.asarray(last.bias) * scale + shift}), name)
         per_channel = (-1,) + (1,) * (len(self.shape(tensor)) - 1)
-        return self.add(Normalization(scale.reshape(per_channel), shift.reshape(per_channel)), tensor, name=name)
+        return self.affine(tensor, input_name, scale.reshape(per_channel), shift.reshape(per_channel), name)
 
 
 def _fields(layer):
