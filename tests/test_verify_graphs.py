@@ -50,6 +50,10 @@ def test_graph_crown_on_a_chain_is_crown(name):
     box = Box(center - 0.1, center + 0.1)
     chain, graph = jax.jit(crown_bounds)(net, box), jax.jit(graph_crown_bounds)(net, box)
     scale = 1.0 + float(np.abs(np.asarray(chain.upper)).max())
+    if name == "activations_back_to_back_and_last":  # the graph path bounds Tanh's input by ReLU's image: tighter
+        assert np.all(np.asarray(graph.lower) >= np.asarray(chain.lower) - 1e-4 * scale)
+        assert np.all(np.asarray(graph.upper) <= np.asarray(chain.upper) + 1e-4 * scale)
+        return
     np.testing.assert_allclose(graph.lower, chain.lower, rtol=1e-4, atol=1e-4 * scale)
     np.testing.assert_allclose(graph.upper, chain.upper, rtol=1e-4, atol=1e-4 * scale)
 
@@ -73,11 +77,12 @@ def test_a_skip_connection_sums_both_branches_exactly():
 @jax.jit
 def _relaxation_gaps(layer, lower, upper, key):
     """Returns (max pool - lower line, upper line - max pool) at random points and both corners of [lower, upper]."""
-    selection, (lower_slope, lower_intercept, upper_slope, upper_intercept) = max_pool_relaxation(layer, lower, upper)
+    choice, (lower_slope, lower_intercept, upper_slope, upper_intercept) = max_pool_relaxation(layer, lower, upper)
     x = lower + (upper - lower) * jax.random.uniform(key, (256,) + lower.shape)
     x = x.at[0].set(lower).at[1].set(upper)
     y = jax.vmap(layer)(x)
-    chosen = x.reshape(x.shape[0], -1)[:, selection.reshape(-1)].reshape(y.shape)
+    assert y.shape[1:] == choice.shape[:-1]
+    chosen = jnp.sum(jax.vmap(layer.patches)(x) * choice, axis=-1)
     return y - (lower_slope * chosen + lower_intercept), upper_slope * chosen + upper_intercept - y
 
 

@@ -2,7 +2,7 @@
 
 All act on one example (no batch axis). Every one is a `LinearLayer` (so interval arithmetic and
 CROWN's backward pass treat it like any affine map) except `MaxPool2d`, which verification
-relaxes by selecting, per window, the input with the largest lower bound (`window_indices`).
+relaxes by selecting, per window, the input with the largest lower bound (`patches`).
 Pooling follows ONNX: windows over the last two axes of (C, H, W), `padding` ((top, bottom),
 (left, right)), no ceil mode.
 """
@@ -13,7 +13,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from guardian.nn.layers import Layer, LinearLayer, _pytree_layer
 
@@ -100,19 +99,11 @@ class _Pool2d:
         return jax.lax.reduce_window(x, init, op, (1, *self.kernel), (1, *self.stride), ((0, 0), *self.padding),
                                      window_dilation=(1, *self.dilation))
 
-    def window_indices(self, shape) -> np.ndarray:
-        """Returns (C, out_h, out_w, kh * kw) flat indices into an input of `shape` (C, H, W); -1 where padding."""
-        channels, height, width = shape
-        out = [(size + sum(pad) - (k - 1) * d - 1) // s + 1
-               for size, pad, k, d, s in zip((height, width), self.padding, self.kernel, self.dilation, self.stride)]
-        rows = (np.arange(out[0])[:, None] * self.stride[0] - self.padding[0][0]
-                + np.arange(self.kernel[0])[None] * self.dilation[0])  # (out_h, kh)
-        cols = (np.arange(out[1])[:, None] * self.stride[1] - self.padding[1][0]
-                + np.arange(self.kernel[1])[None] * self.dilation[1])  # (out_w, kw)
-        r, c = rows[:, None, :, None], cols[None, :, None, :]  # (out_h, out_w, kh, kw)
-        inside = (r >= 0) & (r < height) & (c >= 0) & (c < width)
-        flat = np.arange(channels)[:, None, None, None, None] * height * width + r * width + c
-        return np.where(inside, flat, -1).reshape(channels, out[0], out[1], -1)
+    def patches(self, x) -> jax.Array:
+        """Returns the windows of x (C, H, W) as (C, out_h, out_w, kh * kw), padding read as 0 (linear in x)."""
+        windows = jax.lax.conv_general_dilated_patches(x[:, None], self.kernel, self.stride, self.padding,
+                                                       rhs_dilation=self.dilation)  # (C, kh * kw, out_h, out_w)
+        return jnp.moveaxis(windows, 1, -1)
 
 
 @_pytree_layer()

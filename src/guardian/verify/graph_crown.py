@@ -2,27 +2,29 @@
 
 The algorithm is `crown`'s (auto_LiRPA's `compute_bounds(method="CROWN")`), over the graph: for
 each activation or max pooling, in topological order, the bounds of its input node come from a
-backward pass from that node to the network input (interval arithmetic where that is exact: a
-path of linear layers with at most one that mixes coordinates), and the layer is replaced by its
-linear relaxation (`relaxations`). A backward pass carries, per node, the stacked lower and upper
+backward pass from that node to the network input, and the layer is replaced by its linear
+relaxation (`relaxations`). Two shortcuts: interval arithmetic where it is exact (a path of linear
+layers with at most one that mixes coordinates), and for the output of an activation or max
+pooling, the image [f(lower), f(upper)] of its input's bounds (f is monotone; per neuron this is
+never looser than a backward pass through f's relaxation, so on a chain with two activations
+back to back the result can be tighter than `crown`'s). A backward pass carries, per node, the stacked lower and upper
 linear bounds of the start node in terms of that node; a layer read by several others receives
 the sum of their coefficients (the branches sum), and a layer of several inputs hands each its
 part (`transpose_inputs`). Max pooling relaxes each output by the window's input with the
-largest lower bound, so its coefficients scatter back onto those inputs.
+largest lower bound, so its coefficients go back onto those inputs (`_unpool`).
 
 Chains of linear layers and activations take `crown`'s fast path instead (`is_layer_chain`).
 """
 
 from __future__ import annotations
 
-import math
-
 import jax.numpy as jnp
 
 from guardian.nn.network import Activation, LinearLayer, MaxPool2d, Network
 from guardian.sets import Box
 from guardian.verify.ibp import input_bounds, interval_step
-from guardian.verify.linear_bounds import contract, identity, interval_exact, signed_magnitude, transpose_inputs
+from guardian.verify.linear_bounds import (contract, identity, interval_exact, signed_magnitude, transpose_inputs,
+                                          transpose_linear)
 from guardian.verify.relaxations import RELAXATIONS, halves, max_pool_relaxation
 
 
@@ -43,19 +45,21 @@ def _path_from_input(net: Network, node: int) -> list | None:
 
 
 def _relax(layer, lower, upper):
-    """Returns (selection, halves): max pooling's selected inputs (else None) and the layer's relaxation as `halves`."""
+    """Returns (choice, halves): max pooling's chosen window inputs (else None) and the layer's relaxation as `halves`."""
     if isinstance(layer, MaxPool2d):
-        selection, relaxation = max_pool_relaxation(layer, lower, upper)
-        return selection, halves(relaxation, 0.0)
+        choice, relaxation = max_pool_relaxation(layer, lower, upper)
+        return choice, halves(relaxation, 0.0)
     return None, halves(RELAXATIONS[type(layer)](layer, lower, upper), 0.0)
 
 
-def _scatter(coeffs, selection, in_shape, ndim: int):
-    """Returns coeffs (*lead, *out_shape) of max pooling's outputs moved onto its selected inputs: (*lead, *in_shape)."""
-    lead = coeffs.shape[: coeffs.ndim - ndim]
-    moved = jnp.zeros(lead + (math.prod(in_shape),), coeffs.dtype)
-    moved = moved.at[..., selection.reshape(-1)].add(coeffs.reshape(lead + (-1,)))
-    return moved.reshape(lead + tuple(in_shape))
+def _unpool(layer: MaxPool2d, coeffs, choice, in_shape, ndim: int):
+    """Returns coeffs (*lead, *out_shape) of max pooling's outputs moved onto their chosen inputs: (*lead, *in_shape).
+
+    The chosen input is `choice` · patches(x), linear in x, so the coefficients go back through the
+    transpose of the window extraction (a transposed convolution).
+    """
+    slotted = coeffs[..., None] * choice
+    return transpose_linear(layer.patches, [in_shape], ndim + 1, slotted)[0]
 
 
 def _backward(net: Network, shapes, relaxed: dict, start: int, center, radius):
@@ -75,11 +79,11 @@ def _backward(net: Network, shapes, relaxed: dict, start: int, center, radius):
             const = const + contract(bound, layer.offset(), ndim)
             parts = transpose_inputs(layer, [shapes[j] for j in sources], ndim, bound)
         else:
-            selection, (slope_mean, slope_gap, intercept_mean, intercept_gap) = relaxed[i]
+            choice, (slope_mean, slope_gap, intercept_mean, intercept_gap) = relaxed[i]
             magnitude = signed_magnitude(bound)
             const = const + contract(bound, intercept_mean, ndim) + contract(magnitude, intercept_gap, ndim)
             bound = bound * slope_mean + magnitude * slope_gap
-            parts = [bound if selection is None else _scatter(bound, selection, shapes[sources[0]], ndim)]
+            parts = [bound if choice is None else _unpool(layer, bound, choice, shapes[sources[0]], ndim)]
         for j, part in zip(sources, parts):
             coeffs[j] = coeffs[j] + part if j in coeffs else part
     if 0 in coeffs:
@@ -100,7 +104,10 @@ def graph_crown_bounds(net: Network, box: Box) -> Box:
         source = net.inputs[i][0]
         if source not in node_bounds:
             path = _path_from_input(net, source)
-            if path is not None and interval_exact(path):
+            producer = net.layers[source - 1] if source > 0 else None
+            if producer is not None and not isinstance(producer, LinearLayer):  # monotone: the image of its input's box
+                pre_lower, pre_upper = interval_step(producer, *node_bounds[net.inputs[source - 1][0]])
+            elif path is not None and interval_exact(path):
                 pre_lower, pre_upper = lower, upper
                 for linear in path:
                     pre_lower, pre_upper = interval_step(linear, pre_lower, pre_upper)

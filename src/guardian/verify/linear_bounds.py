@@ -16,8 +16,13 @@ def transpose_inputs(layer, in_shapes, out_ndim: int, coeffs) -> list:
     per input of shape in_shapes[j]."""
     if isinstance(layer, Dense):
         return [coeffs @ layer.weight]
+    return transpose_linear(layer.linear, in_shapes, out_ndim, coeffs)
+
+
+def transpose_linear(fn, in_shapes, out_ndim: int, coeffs) -> list:
+    """Returns coeffs (*lead, *out_shape) mapped back through the linear function `fn` of inputs of shapes in_shapes."""
     lead = coeffs.shape[: coeffs.ndim - out_ndim]
-    back = jax.linear_transpose(layer.linear, *(jax.ShapeDtypeStruct(shape, coeffs.dtype) for shape in in_shapes))
+    back = jax.linear_transpose(fn, *(jax.ShapeDtypeStruct(shape, coeffs.dtype) for shape in in_shapes))
     flat = coeffs.reshape((-1,) + coeffs.shape[len(lead):])
     parts = jax.vmap(back)(flat)
     return [part.reshape(lead + tuple(shape)) for part, shape in zip(parts, in_shapes)]

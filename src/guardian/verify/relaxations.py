@@ -143,25 +143,22 @@ RELAXATIONS = {
 
 
 def max_pool_relaxation(layer: MaxPool2d, lower, upper):
-    """Returns (selection, relaxation): per output of max pooling over inputs in [lower, upper] (C, H, W), the flat
-    input index `selection` (C, out_h, out_w) of the window's input with the largest lower bound, and the
-    relaxation of the output in terms of that input x_s.
+    """Returns (choice, relaxation): per output of max pooling over inputs in [lower, upper] (C, H, W), the one-hot
+    `choice` (C, out_h, out_w, kh * kw) of the window's input x_s with the largest lower bound, and the relaxation
+    of the output in terms of x_s.
 
     Lower: y >= x_s (slope 1). Upper: y = x_s where x_s's lower bound is at least every other
     input's upper bound (slope 1, exact), else y <= the largest upper bound in the window (slope 0),
-    the DeepPoly/CROWN relaxation of max.
+    the DeepPoly/CROWN relaxation of max. Padding is never chosen (it counts as -inf).
     """
-    windows = layer.window_indices(lower.shape)
-    padding = windows < 0
-    gather = lambda values: jnp.where(padding, -jnp.inf, values.reshape(-1)[jnp.maximum(windows, 0)])
-    window_lower, window_upper = gather(lower), gather(upper)
-    best = jnp.argmax(window_lower, axis=-1)
-    selection = jnp.take_along_axis(jnp.asarray(windows), best[..., None], axis=-1)[..., 0]
-    chosen_lower = jnp.take_along_axis(window_lower, best[..., None], axis=-1)[..., 0]
-    others = jnp.where(jax.nn.one_hot(best, windows.shape[-1], dtype=bool), -jnp.inf, window_upper)
-    exact = chosen_lower >= others.max(axis=-1)
+    inside = layer.patches(jnp.ones_like(lower)) > 0.5
+    window_lower = jnp.where(inside, layer.patches(lower), -jnp.inf)
+    window_upper = jnp.where(inside, layer.patches(upper), -jnp.inf)
+    choice = jax.nn.one_hot(jnp.argmax(window_lower, axis=-1), window_lower.shape[-1], dtype=lower.dtype)
+    chosen_lower = jnp.max(window_lower, axis=-1)
+    exact = chosen_lower >= jnp.max(jnp.where(choice > 0, -jnp.inf, window_upper), axis=-1)
     one, zero = jnp.ones_like(chosen_lower), jnp.zeros_like(chosen_lower)
-    return selection, (one, zero, jnp.where(exact, 1.0, 0.0), jnp.where(exact, 0.0, window_upper.max(axis=-1)))
+    return choice, (one, zero, jnp.where(exact, 1.0, 0.0), jnp.where(exact, 0.0, jnp.max(window_upper, axis=-1)))
 
 
 def halves(relaxation, offset):
