@@ -3,7 +3,7 @@
 import numpy as np
 import onnx
 import pytest
-from onnx import TensorProto, helper
+from onnx import helper
 
 import guardian.nn as gnn
 from guardian.nn import Add, Concat, MaxPool2d, Pad, Sub

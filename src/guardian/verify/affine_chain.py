@@ -23,7 +23,8 @@ import jax.numpy as jnp
 
 from guardian.nn.network import Activation, Dense, LeakyReLU, ReLU, apply_layers
 from guardian.sets import Box
-from guardian.verify.crown import RELAXATIONS, _backward, pre_activation_bounds, prepared_layers
+from guardian.verify.crown import _backward, pre_activation_bounds, prepared_layers
+from guardian.verify.relaxations import RELAXATIONS
 
 RELU_TYPES = (ReLU, LeakyReLU)
 

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 
 from guardian.nn.network import Activation, Clip, Dense, LinearLayer, Network, Normalization, layer_shapes

@@ -10,6 +10,9 @@
 
 All return a Box of the flattened outputs over the flattened input box and are sound; the budget
 keywords are those of the method's function (`iterations`, `rounds`, `batch`, `time_limit`, ...).
+"ibp" and "crown" bound any `Network` graph; "alpha-crown", "bab" and "milp" work on chains of
+linear layers and elementwise activations and raise ValueError for other graphs (skip connections,
+joins, max pooling).
 """
 
 from __future__ import annotations
