@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from guardian.scenarios import taxinet
+from guardian.scenarios import taxinet, taxinet_control
 
 QUICK = taxinet.TaxinetConfig(
     num_steps=15, num_rollouts=2000, attack_iterations=5, grid_cross_track_nodes=41, grid_heading_nodes=21,
@@ -33,7 +33,11 @@ def check_outputs(out, metrics):
 def test_render_camera_quick_run(tmp_path):
     metrics = taxinet.run(QUICK, tmp_path)
     check_outputs(tmp_path, metrics)
-    assert metrics["estimator_error"]["calibration"]["num_samples"] >= 1000
+    assert metrics["estimator_error"]["estimator_calibration"]["num_samples"] >= 1000
+    # the held-out maximum of N samples: δ = 2 / (N + 1) per observation, T·δ over the run
+    n = metrics["estimator_error"]["estimator_calibration"]["num_samples"]
+    assert np.isclose(metrics["guarantee"]["miss_probability_per_step"], 2 / (n + 1))
+    assert np.isclose(metrics["guarantee"]["failure_probability_bound"], QUICK.num_steps * 2 / (n + 1))
 
 
 @pytest.mark.slow
@@ -46,7 +50,8 @@ def test_gan_camera_quick_run(tmp_path, shared_dir):
     metrics = taxinet.run(config, tmp_path)
     guardian = check_outputs(tmp_path, metrics)
     assert guardian["runway_departures"] == 0 and guardian["monte_carlo"]["departures"] == 0
-    assert metrics["estimator_error"]["source"] == "set by hand"
+    assert metrics["estimator_error"]["source"] == "set by hand" and not metrics["estimator_error"]["sound"]
+    assert metrics["guarantee"]["failure_probability_bound"] == 1.0  # a hand-set error promises nothing
 
 
 def test_missing_models_dir_is_a_clear_error(tmp_path):
@@ -57,15 +62,53 @@ def test_missing_models_dir_is_a_clear_error(tmp_path):
 
 def test_nominal_controller_is_the_papers():
     x_hat = np.array([2.0, np.deg2rad(3.0)])
-    assert np.isclose(float(taxinet.nominal_rudder(x_hat)), -0.74 * 2.0 - 0.44 * 3.0, atol=1e-5)
-    assert float(taxinet.nominal_rudder(np.array([-30.0, 0.0]))) == 12.0
-    assert np.isclose(float(taxinet.nominal_control(x_hat)), np.tan(np.deg2rad(-0.74 * 2 - 0.44 * 3)), atol=1e-6)
+    assert np.isclose(float(taxinet_control.nominal_rudder(x_hat)), -0.74 * 2.0 - 0.44 * 3.0, atol=1e-5)
+    assert float(taxinet_control.nominal_rudder(np.array([-30.0, 0.0]))) == 12.0
+    assert float(taxinet_control.nominal_rudder(np.array([-30.0, 0.0]), limit_deg=7.0)) == 7.0
+    nominal = taxinet_control.make_nominal(QUICK)
+    assert np.isclose(float(nominal(x_hat)), np.tan(np.deg2rad(-0.74 * 2 - 0.44 * 3)), atol=1e-6)
+    authors = taxinet_control.make_nominal(dataclasses.replace(QUICK, nominal_rudder_limit=7.0))
+    assert np.isclose(float(authors(np.array([-30.0, 0.0]))), np.tan(np.deg2rad(7.0)), atol=1e-6)
+
+
+@pytest.mark.parametrize("attack", taxinet_control.ATTACKS)
+def test_attacks_move_the_nominal_rudder_their_way_within_eps(attack):
+    """State-target PGD lowers the nominal rudder (toward the near edge), rudder-target PGD pulls it up
+    toward +7° (the far edge); both stay within ε, and only the authors' variant may leave [0, 1]."""
+    import jax
+
+    config = dataclasses.replace(QUICK, attack=attack, attack_iterations=40,
+                                 attack_clip_observation=attack == "state-target")
+    observe, estimator, _ = taxinet.make_camera(config)
+    pgd = taxinet_control.make_attack(config, estimator)
+    y = observe(taxinet.initial_state(config), jax.random.PRNGKey(3))
+    y_tilde, _ = pgd.perturb(y, pgd.init(y.shape[0]), 0.0)
+    assert float(np.max(np.abs(np.asarray(y_tilde - y)))) <= config.eps + 1e-6
+    rudder = lambda obs: float(taxinet_control.raw_rudder(estimator(obs)))
+    if attack == "state-target":
+        assert rudder(y_tilde) < rudder(y) and 0.0 <= float(y_tilde.min()) and float(y_tilde.max()) <= 1.0
+    else:
+        assert abs(rudder(y_tilde) - 7.0) < abs(rudder(y) - 7.0)
+
+
+def test_command_line_profile_and_options():
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    taxinet.add_arguments(parser)
+    config = taxinet.config_from_args(parser.parse_args(["--profile", "authors", "--initial-heading", "4",
+                                                         "--eps", "0.03"]))
+    assert config.attack == "rudder-target" and config.estimator_error == (1.5, 12.0) and config.smoothing == 0.5
+    assert config.nominal_rudder_limit == 7.0 and not config.attack_clip_observation
+    assert config.initial_state == (200.0, -5.0, 4.0) and config.eps == 0.03
+    default = taxinet.config_from_args(parser.parse_args([]))
+    assert default == taxinet.TaxinetConfig()
 
 
 def test_attack_reach_never_exceeds_the_crown_bound():
     """What PGD finds is an attack within ε, so CROWN's bound on the operating-point shift covers it."""
     observe, estimator, _ = taxinet.make_camera(QUICK)
-    reach = taxinet.attack_reach(QUICK, observe, estimator, cross_tracks=(-10.0, -5.0), samples=2,
+    reach = taxinet_control.attack_reach(QUICK, observe, estimator, cross_tracks=(-10.0, -5.0), samples=2,
                                  iterations=20, restarts=2)
     assert len(reach["rows"]) == 4
     for row in reach["rows"]:

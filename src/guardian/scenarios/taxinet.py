@@ -33,7 +33,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian import cache, nn
-from guardian.attacks import PGD
 from guardian.filters import GuardianFilter, PassThrough
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
@@ -42,12 +41,13 @@ from guardian.scenarios.common import (add_bound_arguments, bound_options, refin
 from guardian.scenarios.taxinet_report import plot, state_sets_along, trajectory_metrics
 from guardian.scenarios.taxinet_train import DATA_DIR, TrainingConfig
 from guardian.sensors.runway_camera import CameraConfig, GanCamera, observe as render_observe
+from guardian.error_model import BandedBounder, ErrorBands, run_guarantee
+from guardian.scenarios import taxinet_errors
+from guardian.scenarios.taxinet_control import ATTACKS, attack_reach, make_attack, make_nominal
 from guardian.sets import Box
 from guardian.sim import ClosedLoop
-from guardian.systems.taxi import (
-    MAX_RUDDER_DEG, plant_disturbance_box, plant_step, rudder_to_control, taxi_system,
-)
-from guardian.verify import CrownBounder, crown_bounds
+from guardian.systems.taxi import plant_disturbance_box, plant_step, taxi_system
+from guardian.verify import CrownBounder
 
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parents[3] / ".." / "shared" / "models"
 GENERATOR_FILE = "taxinet_gan_generator.nnet"
@@ -63,12 +63,17 @@ class TaxinetConfig:
     models_dir: str | None = None  # for "gan"; default ../shared/models
     estimator: str = "estimator_certified.npz"  # for "render": a file in guardian/data/taxinet/
     eps: float = 0.021
+    attack: str = "state-target"  # or "rudder-target" (the authors'): guardian.scenarios.taxinet_control
     attack_step: float = 0.005
     attack_iterations: int = 40
     # PGD's target [p_y m, θ deg] lies far along (0.74, 0.44), the nominal controller's gains, so
     # the loss gradient is that of -φ: the attack turns the aircraft toward -p_y (left edge here)
     attack_target: tuple[float, float] = (740.0, 440.0)
     attack_weights: tuple[float, float] = (1.0, 1.0)
+    rudder_target: float = 7.0  # deg, the "rudder-target" attack's goal for the nominal rudder
+    attack_clip_observation: bool = True  # project ỹ onto the valid pixel range [0, 1]
+    nominal_rudder_limit: float = 12.0  # |φ_nominal| (deg); the filter's controls span ±12° either way
+    smoothing: float = 0.0  # w of the nominal's x̂_t = (1 - w) L(ỹ_t) + w f(x̂_{t-1}, u_{t-1}) (guardian.sim)
     initial_state: tuple[float, float, float] = (200.0, -5.0, 0.0)  # [p_x m, p_y m, θ deg]
     num_steps: int = 150
     grid_cross_track: float = 14.0
@@ -76,7 +81,7 @@ class TaxinetConfig:
     grid_heading_nodes: int = 61
     solver_controls: int = 11
     solver_tolerance: float = 1e-4
-    solver_max_iterations: int = 1000
+    solver_max_iterations: int = 2000
     filter_controls: int = 21
     filter_refine: int = 11
     num_rollouts: int = 100_000
@@ -84,7 +89,17 @@ class TaxinetConfig:
     gan_calibration_samples: int = 10_000
     gan_calibration_heading: float = 30.0  # |θ| range of the calibration samples (deg)
     gan_error_quantile: float = 1.0
-    estimator_error: tuple[float, float] | None = None  # set by hand instead of calibrated (m, deg)
+    estimator_error: tuple[float, float] | None = None  # set by hand instead of calibrated (m, deg): not sound
+    # The error model of X̄ (guardian.error_model, guardian.scenarios.taxinet_errors): "held-out" — the
+    # estimator's own calibration (the maximum over its held-out images); "global" — one bound from a
+    # draw of `error_samples` images at `miss_probability`; "bands" — one bound per band of the true
+    # heading (`heading_bands`, deg), each at `miss_probability`
+    error_model: str = "held-out"
+    error_region: str = "runway"  # calibrate on |p_y| <= 10 m ("runway") or on its states in Ω* ("safe-set")
+    miss_probability: float = 1e-4  # δ per observation of the "global" and "bands" models
+    heading_bands: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
+    error_samples: int = 200_000
+    error_seed: int = 1
     # The safe set also bounds |θ| (deg) to the estimator's calibrated range, so that Theorem 1's
     # premise x ∈ X̄ holds wherever V >= 0; None: the paper's |p_y| <= 10 m alone
     heading_limit: float | None = None
@@ -106,7 +121,7 @@ class TaxinetConfig:
 class HeadingInRadians:
     """A StateBounder for the loop from one whose outputs are [p_y (m), θ (deg)]: θ in radians."""
 
-    bounder: CrownBounder
+    bounder: BandedBounder
 
     @property
     def method(self) -> str:
@@ -121,23 +136,9 @@ class HeadingInRadians:
         return Box.tree_unflatten(None, (box.lower * DEGREES_TO_RADIANS, box.upper * DEGREES_TO_RADIANS))
 
 
-CROSS_TRACK_GAIN, HEADING_GAIN = 0.74, 0.44  # nominal rudder gains: degrees per m, per degree
-
-
 def make_system(config: TaxinetConfig):
     """Returns the filter's (p_y, θ) system with the config's safe set."""
     return taxi_system(heading_limit_deg=config.heading_limit)
-
-
-def nominal_rudder(x_hat: jax.Array) -> jax.Array:
-    """Returns φ = clip(-0.74 p̂_y - 0.44 θ̂, ±12°) in degrees for x̂ = [p_y (m), θ (rad)]."""
-    phi = -CROSS_TRACK_GAIN * x_hat[0] - HEADING_GAIN * jnp.rad2deg(x_hat[1])
-    return jnp.clip(phi, -MAX_RUDDER_DEG, MAX_RUDDER_DEG)
-
-
-def nominal_control(x_hat: jax.Array, t=None) -> jax.Array:
-    """Returns the nominal control u = tan φ of `nominal_rudder`."""
-    return rudder_to_control(nominal_rudder(x_hat))
 
 
 def models_dir(config: TaxinetConfig) -> Path:
@@ -206,14 +207,6 @@ def make_camera(config: TaxinetConfig) -> tuple:
     raise ValueError(f"camera must be 'render' or 'gan', got {config.camera!r}")
 
 
-def make_attack(config: TaxinetConfig, estimator: nn.Network) -> PGD:
-    """Returns targeted PGD on the pixels (clipped to [0, 1]) pulling [p̂_y, θ̂ (deg)] to the target."""
-    target = jnp.asarray(config.attack_target, dtype=jnp.float32)
-    return PGD(lambda y: nn.forward(estimator, y), lambda t: target, config.eps, config.attack_step,
-               config.attack_iterations, weights=jnp.asarray(config.attack_weights, jnp.float32),
-               warm_start=True, observation_lower=0.0, observation_upper=1.0)
-
-
 def make_loop(config: TaxinetConfig, safety_filter, observe, bounder, refined_bounder=None) -> ClosedLoop:
     """Returns the closed loop of the runway scenario around `safety_filter` (with the refinement policy
     given `refined_bounder`)."""
@@ -224,7 +217,7 @@ def make_loop(config: TaxinetConfig, safety_filter, observe, bounder, refined_bo
         observe=observe,
         attack=make_attack(config, bounder.bounder.network),
         bounder=bounder,
-        nominal=nominal_control,
+        nominal=make_nominal(config),
         filter=safety_filter,
         dynamics=lambda x, u, d: plant_step(system, x, u, d),
         disturbance=disturbance,
@@ -232,6 +225,8 @@ def make_loop(config: TaxinetConfig, safety_filter, observe, bounder, refined_bo
         sampling_time=system.sampling_time,
         predict=system.enclose if config.recursive_state_set else None,
         refined_bounder=refined_bounder,
+        smoothing=config.smoothing,
+        predict_estimate=lambda x_hat, u: system.step(x_hat, u, 0.5 * (system.disturbance.lower + system.disturbance.upper)),
     )
 
 
@@ -241,60 +236,33 @@ def initial_state(config: TaxinetConfig) -> jax.Array:
     return jnp.array([p_x, p_y, math.radians(heading)], dtype=jnp.float32)
 
 
-def attack_reach(config: TaxinetConfig, observe, estimator: nn.Network, cross_tracks=(-10.0, -8.0, -5.0),
-                 samples: int = 5, iterations: int = 200, restarts: int = 3) -> dict:
-    """Returns how far an ε-attack can move the nominal controller's operating point at states
-    p_y ∈ `cross_tracks` (m), θ = 0, `samples` camera draws each.
-
-    The nominal rudder is -0.74 r (degrees), r = p̂_y + (0.44/0.74) θ̂ (m, θ̂ in degrees), so the
-    unfiltered loop can hold or push the aircraft toward -p_y only where the attacked r >= 0:
-    it can leave the runway at p_y = -10 m only if r + Δr >= 0 there. Δr is reported as found by
-    PGD (`iterations` sign steps of 0.005 from `restarts` random starts, pixels in [0, 1]) and
-    as CROWN's upper bound, which no attack within ε can exceed.
-    """
-    ratio = HEADING_GAIN / CROSS_TRACK_GAIN
-    operating_point = lambda y: jnp.dot(nn.forward(estimator, y), jnp.array([1.0, ratio]))
-    gradient = jax.grad(operating_point)
-    eps = config.eps
-
-    @jax.jit
-    def reach(y, key):
-        def ascend(_, delta):
-            delta = delta + config.attack_step * jnp.sign(gradient(y + delta))
-            return jnp.clip(y + jnp.clip(delta, -eps, eps), 0.0, 1.0) - y
-
-        starts = jax.random.uniform(key, (restarts,) + y.shape, minval=-eps, maxval=eps)
-        found = jax.vmap(lambda d: operating_point(y + jax.lax.fori_loop(0, iterations, ascend,
-                                                                        jnp.clip(y + d, 0.0, 1.0) - y)))(starts)
-        box = crown_bounds(estimator, Box.tree_unflatten(None, (y - eps, y + eps)))
-        r = operating_point(y)
-        return r, jnp.max(found) - r, box.upper[0] + ratio * box.upper[1] - r
-
-    rows = []
-    for p_y in cross_tracks:
-        for k in range(samples):
-            x = jnp.array([200.0 + 7.0 * k, p_y, 0.0])
-            key = jax.random.PRNGKey(config.seed + k)
-            r, found, bound = (float(v) for v in reach(observe(x, key), jax.random.fold_in(key, 1)))
-            rows.append({"cross_track_m": p_y, "operating_point_m": r, "pgd_shift_m": found,
-                         "crown_shift_bound_m": bound})
-    edge = [row for row in rows if row["cross_track_m"] == min(cross_tracks)]
-    return {
-        "rows": rows,
-        "edge_pgd_can_hold": any(r["operating_point_m"] + r["pgd_shift_m"] >= 0 for r in edge),
-        "edge_any_attack_can_hold": any(r["operating_point_m"] + r["crown_shift_bound_m"] >= 0 for r in edge),
-    }
+def error_draw_function(config: TaxinetConfig, estimator: nn.Network):
+    """Returns draw(num, seed) -> (true [p_y m, θ deg], estimates), each (num, 2), for the config's camera."""
+    if config.camera == "gan":
+        generator = nn.load(models_dir(config) / GENERATOR_FILE)
+        return lambda num, seed: gan_samples(config, generator, estimator, jax.random.PRNGKey(seed), num,
+                                             config.gan_calibration_heading)
+    return lambda num, seed: taxinet_errors.error_draw(num, seed, config.estimator)
 
 
-def estimator_error(config: TaxinetConfig, calibration: dict) -> list:
-    """Returns e_x̂ [m, deg]: the calibrated one, or the config's hand-set `estimator_error`."""
-    return calibration["error"] if config.estimator_error is None else list(config.estimator_error)
+def error_model(config: TaxinetConfig, estimator: nn.Network, calibration: dict, value_fn=None) -> tuple:
+    """Returns (ErrorBands, source) of the config's error model (guardian.scenarios.taxinet_errors);
+    V is built when the model is calibrated on Ω* and `value_fn` is not given."""
+    drawn = config.error_model != "held-out" and config.estimator_error is None
+    if value_fn is None and drawn and config.error_region == "safe-set":
+        value_fn = build_value_function(config)[0]
+    return taxinet_errors.error_bands(config, calibration, error_draw_function(config, estimator), value_fn)
 
 
-def make_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict) -> "HeadingInRadians":
-    """Returns the `bound_method` bounder of the (p_y, θ) set, inflated by `estimator_error`."""
-    error = estimator_error(config, calibration)
-    return HeadingInRadians(CrownBounder(estimator, jnp.asarray(error, jnp.float32), config.bound_method))
+def bounder_of(config: TaxinetConfig, estimator: nn.Network, bands: ErrorBands) -> HeadingInRadians:
+    """Returns the `bound_method` bounder of X̄: the verified box of the estimate and the error model `bands`."""
+    zero_error = jnp.zeros(estimator.output_size, jnp.float32)
+    return HeadingInRadians(BandedBounder(CrownBounder(estimator, zero_error, config.bound_method), bands))
+
+
+def make_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict, value_fn=None) -> HeadingInRadians:
+    """Returns `bounder_of` the config's error model."""
+    return bounder_of(config, estimator, error_model(config, estimator, calibration, value_fn)[0])
 
 
 def make_refined_bounder(config: TaxinetConfig, bounder: "HeadingInRadians") -> "HeadingInRadians | None":
@@ -324,7 +292,8 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     value_fn, cached = build_value_function(config, cache_dir)
     value_time = time.perf_counter() - start
     observe, estimator, calibration = make_camera(config)
-    bounder = make_bounder(config, estimator, calibration)
+    bands, error_source = error_model(config, estimator, calibration, value_fn)
+    bounder = bounder_of(config, estimator, bands)
     refined_bounder = make_refined_bounder(config, bounder)
     assumptions = assumption_maps(make_system(config), value_fn)
     filters = make_filters(config, value_fn, assumptions)
@@ -343,8 +312,11 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
         "scenario": "taxinet",
         "camera": config.camera,
         "eps": config.eps,
-        "estimator_error": {"source": "calibrated" if config.estimator_error is None else "set by hand",
-                            "error_m_deg": estimator_error(config, calibration), "calibration": calibration},
+        "estimator_error": {"source": error_source, "sound": error_source != "set by hand",
+                            "model": config.error_model, "region": config.error_region,
+                            "error_m_deg": bands.errors.max(0).tolist(), "bands": bands.as_dict(),
+                            "estimator_calibration": calibration},
+        "guarantee": run_guarantee(bands.miss_probability, config.num_steps),
         "filters": per_filter,
         "attack_reach": attack_reach(config, observe, estimator),
         "value_function": {"cached": cached, "hash": value_fn.hash, "seconds": value_time,
@@ -360,23 +332,45 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     return metrics
 
 
+# The authors' published loop (as issue 20 quotes it): their attack, nominal clip and estimate
+# smoothing, and a hand-set error of 1.5 m / 12° added to the CROWN box. Not sound: the error is not
+# calibrated (δ = 1).
+AUTHORS_PROFILE = {"attack": "rudder-target", "attack_clip_observation": False, "nominal_rudder_limit": 7.0,
+                   "smoothing": 0.5, "estimator_error": (1.5, 12.0)}
+PROFILES = {"default": {}, "authors": AUTHORS_PROFILE}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Adds the scenario's command-line options."""
-    parser.add_argument("--camera", choices=["render", "gan"], default=TaxinetConfig.camera)
+    """Adds the scenario's command-line options (each defaults to the config's value)."""
+    parser.add_argument("--profile", choices=sorted(PROFILES), default=None,
+                        help="settings preset: 'authors' is the published loop with its hand-set error (not sound)")
+    parser.add_argument("--camera", choices=["render", "gan"], default=None)
     parser.add_argument("--models-dir", default=None, help="folder of the published NNet files (gan)")
-    parser.add_argument("--estimator", default=TaxinetConfig.estimator,
-                        help="render camera: estimator file in guardian/data/taxinet/")
-    parser.add_argument("--eps", type=float, default=TaxinetConfig.eps, help="attack budget ε")
-    parser.add_argument("--rollouts", type=int, default=TaxinetConfig.num_rollouts, help="Monte Carlo rollouts")
-    parser.add_argument("--seed", type=int, default=TaxinetConfig.seed)
+    parser.add_argument("--estimator", default=None, help="render camera: estimator file in guardian/data/taxinet/")
+    parser.add_argument("--eps", type=float, default=None, help="attack budget ε")
+    parser.add_argument("--attack", choices=list(ATTACKS), default=None, help="PGD's goal (taxinet_control)")
+    parser.add_argument("--initial-cross-track", type=float, default=None, help="p_y(0) in m")
+    parser.add_argument("--initial-heading", type=float, default=None, help="θ(0) in degrees")
+    parser.add_argument("--error-model", choices=list(taxinet_errors.ERROR_MODELS), default=None,
+                        help="X̄'s error bound: the estimator's held-out maximum, or a drawn one at --miss-probability")
+    parser.add_argument("--error-region", choices=list(taxinet_errors.ERROR_REGIONS), default=None)
+    parser.add_argument("--miss-probability", type=float, default=None, help="δ per observation of a drawn model")
+    parser.add_argument("--rollouts", type=int, default=None, help="Monte Carlo rollouts")
+    parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--recursive-state-set", action=argparse.BooleanOptionalAction, default=None,
                         help="intersect X̄ with the prediction of the last one (default: the config's)")
     add_bound_arguments(parser, TaxinetConfig)
 
 
 def config_from_args(args: argparse.Namespace, base: TaxinetConfig = TaxinetConfig()) -> TaxinetConfig:
-    """Returns the config with the command-line options applied."""
-    recursive = base.recursive_state_set if args.recursive_state_set is None else args.recursive_state_set
-    return dataclasses.replace(base, camera=args.camera, models_dir=args.models_dir or base.models_dir,
-                               estimator=args.estimator, eps=args.eps, num_rollouts=args.rollouts, seed=args.seed,
-                               recursive_state_set=recursive, **bound_options(args, base))
+    """Returns the config with the command-line options applied (the profile first, then each option given)."""
+    base = dataclasses.replace(base, **PROFILES[args.profile or "default"])
+    p_x, p_y, heading = base.initial_state
+    given = {"camera": args.camera, "models_dir": args.models_dir, "estimator": args.estimator, "eps": args.eps,
+             "attack": args.attack, "error_model": args.error_model, "error_region": args.error_region,
+             "miss_probability": args.miss_probability, "num_rollouts": args.rollouts, "seed": args.seed,
+             "recursive_state_set": args.recursive_state_set}
+    initial = (p_x, p_y if args.initial_cross_track is None else args.initial_cross_track,
+               heading if args.initial_heading is None else args.initial_heading)
+    return dataclasses.replace(base, initial_state=initial, **{k: v for k, v in given.items() if v is not None},
+                               **bound_options(args, base))

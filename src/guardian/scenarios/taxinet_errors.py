@@ -1,0 +1,156 @@
+"""Large held-out draws of the render estimator's error, for calibrating e with a stated miss probability.
+
+A draw renders `num` images of states uniform in the calibrated region (|p_y| <= 10 m, |θ| <=
+30°, p_x in [0, 2000] m, fresh camera noise each) and records the true [p_y (m), θ (deg)] and the
+estimate. It is computed in chunks of `CHUNK` images, each seeded by (seed, chunk index) and kept
+in the artefact cache, so a draw of 10⁶ images can be extended or resumed and is bit-for-bit the
+same wherever it runs.
+
+`error_bands` turns a draw into the run's error model (`guardian.error_model.ErrorBands`): one
+bound ("global") or one per band of the true heading ("bands"), each at the config's miss
+probability δ, over the whole draw ("runway") or over its states in Ω* ("safe-set"). For the render
+camera the models of the default settings are shipped in guardian/data/taxinet/error_models.json
+(keyed by every setting that determines them, V's hash for "safe-set"), so a run needs no draw;
+other settings are computed from the (cached) draw.
+
+`python -m guardian.scenarios.taxinet_errors --samples 400000 --seed 1` draws (and caches) one;
+`--ship` then writes the default models into the shipped file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from guardian import cache, nn
+from guardian.error_model import ErrorBands, calibrate_bands
+from guardian.nn.calibrate import ErrorCalibration, calibrate_error
+from guardian.progress import progress
+from guardian.scenarios.taxinet_train import DATA_DIR, TrainingConfig, sample_states, targets_of
+from guardian.sensors.runway_camera import CameraConfig, observe_batch
+
+CHUNK = 10_000  # images per cached chunk
+SHIPPED = DATA_DIR / "error_models.json"
+ERROR_MODELS = ("held-out", "global", "bands")
+ERROR_REGIONS = ("runway", "safe-set")
+
+
+def region_config() -> TrainingConfig:
+    """Returns the sampling settings of a draw: the training ranges with |p_y| <= the calibrated 10 m."""
+    training = TrainingConfig()
+    return dataclasses.replace(training, cross_track_range=training.calibration_cross_track)
+
+
+def load_estimator(estimator: str) -> tuple[nn.Network, CameraConfig]:
+    """Returns the render estimator `estimator` (a file in guardian/data/taxinet/) and its camera."""
+    net, metadata = nn.load_native(DATA_DIR / estimator)
+    return net, CameraConfig(**metadata["camera_config"])
+
+
+def _chunk(net: nn.Network, camera: CameraConfig, seed: int, index: int, estimator: str) -> np.ndarray:
+    """Returns chunk `index` of the draw `seed`: rows [p_y, θ (deg), p̂_y, θ̂ (deg)], shape (CHUNK, 4)."""
+    settings = {"estimator": estimator, "seed": seed, "index": index, "chunk": CHUNK,
+                "camera": dataclasses.asdict(camera), "region": dataclasses.asdict(region_config())}
+    path = cache.cache_dir() / "taxinet_errors" / f"{cache.config_key(settings)}.npy"
+    if path.exists():
+        return np.load(path)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
+    k_state, k_noise = jax.random.split(key)
+    states = sample_states(k_state, CHUNK, region_config())
+    observations = observe_batch(jnp.asarray(states), jax.random.split(k_noise, CHUNK), camera)
+    estimates = np.asarray(jax.jit(lambda y: nn.forward(net, y))(observations))
+    rows = np.concatenate([targets_of(states), estimates], axis=1).astype(np.float32)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.save(path, rows)
+    return rows
+
+
+def error_draw(num: int, seed: int, estimator: str = "estimator_certified.npz") -> tuple[np.ndarray, np.ndarray]:
+    """Returns (true [p_y m, θ deg], estimates), each (num, 2), of draw `seed` (num rounded up to CHUNK)."""
+    net, camera = load_estimator(estimator)
+    chunks = -(-num // CHUNK)
+    rows = np.concatenate([_chunk(net, camera, seed, i, estimator)
+                           for i in progress(range(chunks), f"error draw {seed}", total=chunks)])
+    return rows[:, :2], rows[:, 2:]
+
+
+def model_key(config, value_hash: str | None) -> dict:
+    """Returns every setting that determines a drawn error model (the shipped file's key)."""
+    keys = ["camera", "estimator", "error_model", "error_region", "miss_probability", "heading_bands",
+            "error_samples", "error_seed"]
+    return {**{k: getattr(config, k) for k in keys}, "value_function": value_hash if config.error_region ==
+            "safe-set" else None, "chunk": CHUNK}
+
+
+def in_safe_set(value_fn, true_m_deg: np.ndarray) -> np.ndarray:
+    """Returns whether each true state [p_y m, θ deg] (N, 2) lies in Ω* = {V >= 0} (off the grid: no)."""
+    states = jnp.asarray(np.stack([true_m_deg[:, 0], np.deg2rad(true_m_deg[:, 1])], 1), jnp.float32)
+    return np.asarray(jax.jit(jax.vmap(value_fn))(states) >= 0.0)
+
+
+def fit(config, true: np.ndarray, estimates: np.ndarray) -> ErrorBands:
+    """Returns the config's error model fitted to a draw (true, estimates in m, deg)."""
+    if config.error_model == "global":
+        return ErrorBands.single(calibrate_error(true, estimates, miss_probability=config.miss_probability))
+    if config.error_model == "bands":
+        return calibrate_bands(true, estimates, 1, config.heading_bands, miss_probability=config.miss_probability)
+    raise ValueError(f"error_model must be one of {ERROR_MODELS}, got {config.error_model!r}")
+
+
+def error_bands(config, calibration: dict, draw: Callable[[int, int], tuple], value_fn) -> tuple[ErrorBands, str]:
+    """Returns (the config's error model, where it came from: "held-out", "set by hand", "shipped" or "drawn").
+
+    `calibration` is the estimator's own record, `draw(num, seed)` returns (true, estimates) of a fresh
+    draw, `value_fn` is V (used for "safe-set"). A hand-set `estimator_error` overrides everything and
+    has no miss probability (δ = 1)."""
+    if config.estimator_error is not None:
+        hand_set = ErrorCalibration(np.asarray(config.estimator_error, float), 0, 1.0, 0.0)
+        return ErrorBands.single(hand_set), "set by hand"
+    if config.error_model == "held-out":
+        return ErrorBands.single(ErrorCalibration.from_dict(calibration)), "held-out"
+    if config.error_region not in ERROR_REGIONS:
+        raise ValueError(f"error_region must be one of {ERROR_REGIONS}, got {config.error_region!r}")
+    key = cache.config_key(model_key(config, value_fn.hash))
+    shipped = json.loads(SHIPPED.read_text()) if SHIPPED.exists() else {}
+    if key in shipped:
+        return ErrorBands.from_dict(shipped[key]["model"]), "shipped"
+    true, estimates = draw(config.error_samples, config.error_seed)
+    if config.error_region == "safe-set":
+        inside = in_safe_set(value_fn, true)
+        true, estimates = true[inside], estimates[inside]
+    return fit(config, true, estimates), "drawn"
+
+
+def miss_rate(bands: ErrorBands, true: np.ndarray, estimates: np.ndarray) -> dict:
+    """Returns how often the true state [p_y m, θ deg] lies outside X̄ built from the exact estimate
+    (no attack: [l, u] = {x̂}) over a fresh draw, beside the model's δ."""
+    sets = jax.jit(jax.vmap(lambda x_hat: bands.state_set(x_hat, x_hat)))(jnp.asarray(estimates, jnp.float32))
+    lower, upper = np.asarray(sets.lower), np.asarray(sets.upper)
+    missed = ~np.all((true >= lower - 1e-5) & (true <= upper + 1e-5), axis=1)
+    return {"samples": int(len(true)), "misses": int(missed.sum()), "rate": float(missed.mean()),
+            "miss_probability": bands.miss_probability}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Draws (and caches) one error sample and prints its size, maximum error and time."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=100_000)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--estimator", default="estimator_certified.npz")
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    true, estimates = error_draw(args.samples, args.seed, args.estimator)
+    errors = np.abs(estimates - true)
+    print({"samples": len(true), "max_error_m_deg": errors.max(0).tolist(),
+           "seconds": round(time.perf_counter() - start, 1)})
+
+
+if __name__ == "__main__":
+    main()

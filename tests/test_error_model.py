@@ -1,0 +1,121 @@
+"""The error model: δ of a calibrated bound, bounds at a target δ, per-band bounds and the X̄ they give."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from guardian.error_model import BandedBounder, ErrorBands, calibrate_bands, run_guarantee
+from guardian.nn.calibrate import (ErrorCalibration, calibrate_error, quantile_for_miss_probability, rank_of_quantile,
+                                   samples_for_miss_probability)
+
+
+def test_miss_probability_is_the_conformal_rate():
+    """For continuous exchangeable errors a new one exceeds the k-th smallest of N with probability
+    exactly (N - k + 1)/(N + 1): here N = 9, k = 8 (quantile 7/8), so 0.2 per dimension."""
+    rng = np.random.default_rng(0)
+    trials, n = 40_000, 9
+    errors = rng.standard_normal((trials, n + 1, 1))
+    calibration = calibrate_error(np.zeros((n, 1)), errors[0, :n], quantile=7 / 8)
+    assert calibration.rank == 8 and np.isclose(calibration.miss_probability, 0.2)
+    kth = np.sort(np.abs(errors[:, :n, 0]), axis=1)[:, 7]
+    rate = np.mean(np.abs(errors[:, n, 0]) > kth)
+    assert abs(rate - 0.2) < 0.01
+    # the maximum of 2-D errors: δ = 2 / (N + 1) by the union bound
+    assert np.isclose(calibrate_error(np.zeros((99, 2)), rng.standard_normal((99, 2))).miss_probability, 0.02)
+
+
+def test_the_bound_at_a_target_miss_probability_is_the_lowest_rank_that_meets_it():
+    rng = np.random.default_rng(1)
+    errors = rng.standard_normal((1000, 2))
+    for target in (2 / 1001, 0.01, 0.05, 0.2):
+        calibration = calibrate_error(np.zeros((1000, 2)), errors, miss_probability=target)
+        assert calibration.miss_probability <= target
+        looser = ErrorCalibration(calibration.error, 1000, (calibration.rank - 2) / 999, 0.0)
+        assert looser.rank == calibration.rank - 1 and looser.miss_probability > target
+        assert np.allclose(calibration.error, np.sort(np.abs(errors), axis=0)[calibration.rank - 1])
+    with pytest.raises(ValueError, match="need"):
+        calibrate_error(np.zeros((100, 2)), errors[:100], miss_probability=1e-3)
+    assert samples_for_miss_probability(1e-3, 2) == 1999
+    assert calibrate_error(np.zeros((1999, 2)), rng.standard_normal((1999, 2)), miss_probability=1e-3).quantile == 1.0
+    assert rank_of_quantile(1000, quantile_for_miss_probability(1000, 0.05, 2)) == 1000 + 1 - 25
+
+
+def test_confidence_bound_is_above_the_average_miss_probability():
+    calibration = calibrate_error(np.zeros((10_000, 2)), np.random.default_rng(2).standard_normal((10_000, 2)))
+    assert calibration.miss_probability < calibration.miss_probability_at_confidence < 10 * calibration.miss_probability
+    record = calibration.as_dict()
+    assert ErrorCalibration.from_dict(record).miss_probability == record["miss_probability"]
+
+
+def _bands(errors, edges=(-30.0, -10.0, 0.0, 10.0, 30.0)):
+    return ErrorBands(1, edges, tuple(ErrorCalibration(np.asarray(e, float), 999, 1.0, 0.0) for e in errors))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 5.0), st.floats(0.0, 20.0)), min_size=4, max_size=4),
+       st.floats(-10, 10), st.floats(-29.9, 29.9), st.floats(-1, 1), st.floats(-1, 1), st.floats(0, 3), st.floats(0, 3))
+def test_banded_state_set_holds_every_state_its_band_explains(errors, p_y, heading, fy, fh, wy, wh):
+    """A true state x of band b with |x̂ - x| <= e_b and x̂ in the verified box [l, u] lies in X̄;
+    X̄ is never wider than the one-bound box with the largest e."""
+    bands = _bands(errors)
+    b = int(np.searchsorted(np.asarray(bands.edges), heading, side="right") - 1)
+    x = np.array([p_y, heading], np.float32)
+    x_hat = x + np.array([fy, fh], np.float32) * np.asarray(errors[b], np.float32)
+    lower, upper = x_hat - np.array([wy, wh], np.float32), x_hat + np.array([wy, wh], np.float32)
+    box = bands.state_set(lower, upper)
+    tol = 1e-4 * (1 + np.abs(x))
+    assert np.all(np.asarray(box.lower) <= x + tol) and np.all(x - tol <= np.asarray(box.upper))
+    widest = np.max(np.asarray(errors), axis=0)
+    assert np.all(np.asarray(box.lower) >= lower - widest - 1e-4) and np.all(np.asarray(box.upper) <= upper + widest + 1e-4)
+
+
+def test_bands_drop_out_where_their_error_cannot_explain_the_estimate():
+    """Large errors only at large headings: a small-heading estimate gets the small bands' X̄."""
+    bands = _bands([(4.0, 8.0), (1.0, 3.0), (1.0, 3.0), (4.0, 8.0)])
+    box = bands.state_set(np.array([0.0, -1.0], np.float32), np.array([0.5, 1.0], np.float32))
+    assert np.allclose(box.lower, [-1.0, -4.0]) and np.allclose(box.upper, [1.5, 4.0])
+    # beyond the calibrated headings no band explains it: the widest error, unclipped
+    box = bands.state_set(np.array([0.0, 60.0], np.float32), np.array([0.0, 60.0], np.float32))
+    assert np.allclose(box.lower, [-4.0, 52.0]) and np.allclose(box.upper, [4.0, 68.0])
+    nan = bands.state_set(np.array([np.nan, 0.0], np.float32), np.array([0.0, 0.0], np.float32))
+    assert np.isnan(np.asarray(nan.lower)).any()  # a faulty box stays a fault
+    single = ErrorBands.single(ErrorCalibration(np.array([2.0, 5.0]), 10, 1.0, 0.0))
+    box = single.state_set(np.array([1.0, 2.0], np.float32), np.array([3.0, 4.0], np.float32))
+    assert np.allclose(box.lower, [-1.0, -3.0]) and np.allclose(box.upper, [5.0, 9.0])
+    restored = ErrorBands.from_dict(bands.as_dict())
+    assert restored.edges == bands.edges and np.array_equal(restored.errors, bands.errors)
+
+
+def test_calibrate_bands_uses_the_true_state_band_and_each_band_delta():
+    rng = np.random.default_rng(3)
+    true = np.stack([rng.uniform(-10, 10, 4000), rng.uniform(-30, 30, 4000)], 1)
+    scale = np.where(np.abs(true[:, 1]) > 20, 5.0, 1.0)[:, None]
+    estimates = true + scale * rng.uniform(-1, 1, true.shape)
+    bands = calibrate_bands(true, estimates, 1, (-30.0, -20.0, 0.0, 20.0, 30.0), miss_probability=0.01)
+    assert bands.errors[0, 0] > 3 and bands.errors[1, 0] < 1.01 and bands.errors[3, 0] > 3
+    assert bands.miss_probability <= 0.01
+    assert all(c.num_samples > 500 for c in bands.calibrations)
+    assert sum(c.num_samples for c in bands.calibrations) == 4000
+
+
+def test_banded_bounder_wraps_the_verified_box():
+    import jax.numpy as jnp
+
+    from guardian.nn import init_mlp
+    from guardian.verify import CrownBounder
+
+    import jax
+    net = init_mlp(jax.random.PRNGKey(0), [3, 8, 2])
+    bands = _bands([(1.0, 1.0)] * 4)
+    bounder = BandedBounder(CrownBounder(net, jnp.zeros(2), "crown"), bands)
+    y = jnp.array([0.1, -0.2, 0.3])
+    box = bounder.bounds(y, 0.01)
+    inner = CrownBounder(net, jnp.zeros(2)).bounds(y, 0.01)
+    assert np.allclose(box.lower[0], inner.lower[0] - 1.0) and np.allclose(box.upper[0], inner.upper[0] + 1.0)
+    assert bounder.with_method("ibp").method == "ibp" and bounder.network is net
+
+
+def test_run_guarantee_is_the_union_bound_over_the_steps():
+    assert np.isclose(run_guarantee(1e-5, 150)["failure_probability_bound"], 1.5e-3)
+    assert run_guarantee(0.1, 150)["failure_probability_bound"] == 1.0
