@@ -155,6 +155,11 @@ def _audit(args) -> int:
     return audit.main([args.scenario, *args.rest])
 
 
+def _sweep(args) -> int:
+    from guardian import sweep
+    return sweep.main([args.scenario, *args.rest])
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Returns the top-level argument parser."""
     parser = argparse.ArgumentParser(prog="guardian", description=__doc__.splitlines()[0])
@@ -181,6 +186,11 @@ def build_parser() -> argparse.ArgumentParser:
     audit.add_argument("scenario", help="scalar, taxinet or landmarks")
     audit.add_argument("rest", nargs=argparse.REMAINDER)
     audit.set_defaults(handler=_audit)
+    sweep = sub.add_parser("sweep", help="run a scenario at every attack budget ε of a list (and every variant)",
+                           add_help=False)
+    sweep.add_argument("scenario")
+    sweep.add_argument("rest", nargs=argparse.REMAINDER)
+    sweep.set_defaults(handler=_sweep)
     certify = sub.add_parser("certify", help="check that {V >= 0} of a scenario's value function is robustly "
                                              "control invariant (exit status 1 where it is not certified)")
     certify.add_argument("scenario", choices=CERTIFIED_SCENARIOS)

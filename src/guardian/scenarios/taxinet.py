@@ -332,6 +332,39 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     return metrics
 
 
+SWEEP_STARTS = ((-8.0, 0.0), (0.0, 0.0), (5.0, 0.0), (8.0, 0.0), (-5.0, -10.0), (-5.0, 10.0))  # (p_y m, θ deg)
+
+
+def unfiltered_departures(config: TaxinetConfig, starts=SWEEP_STARTS) -> list[bool]:
+    """Returns, per start (p_y m, θ deg) at the config's p_x, whether the unfiltered aircraft leaves the runway."""
+    observe, estimator, calibration = make_camera(config)
+    system = make_system(config)
+    unfiltered = PassThrough(system.control_lower, system.control_upper)
+    loop = make_loop(config, unfiltered, observe, make_bounder(config, estimator, calibration))
+    x0s = jnp.asarray([[config.initial_state[0], p_y, math.radians(h)] for p_y, h in starts], jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed + 1), len(starts))
+    states = jax.jit(loop.batch_rollout, static_argnums=2)(x0s, keys, config.num_steps).states
+    return [bool(left) for left in np.any(np.abs(np.asarray(states[..., 1])) > system.half_width, axis=1)]
+
+
+def sweep_point(config: TaxinetConfig, out: Path) -> dict:
+    """Returns one row of `guardian sweep taxinet`: the run from the paper's start, and the unfiltered
+    aircraft from the `SWEEP_STARTS` too."""
+    metrics = run(config, out)
+    none, guardian = metrics["filters"]["none"], metrics["filters"]["guardian"]
+    others = unfiltered_departures(config)
+    return {"unfiltered_leaves": none["left_runway"],
+            "unfiltered_leaves_other_starts": sum(others), "other_starts": len(others),
+            "unfiltered_mc_departures": none["monte_carlo"]["departures"],
+            "guardian_leaves": guardian["left_runway"], "guardian_min_margin_m": guardian["min_margin_m"],
+            "interventions": guardian["interventions"], "assumption_2_held": guardian["assumption_2"]["held"],
+            "mc_departures": guardian["monte_carlo"]["departures"],
+            "mc_rollouts": guardian["monte_carlo"]["num_rollouts"],
+            "state_set_width_m": guardian["state_set_width"]["cross_track_m"]["median"],
+            "state_set_width_deg": guardian["state_set_width"]["heading_deg"]["median"],
+            "x_outside_state_set_steps": guardian["true_state_outside_state_set_steps"]}
+
+
 # The authors' published loop (as issue 20 quotes it): their attack, nominal clip and estimate
 # smoothing, and a hand-set error of 1.5 m / 12° added to the CROWN box. Not sound: the error is not
 # calibrated (δ = 1).
