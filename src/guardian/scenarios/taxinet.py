@@ -85,6 +85,7 @@ class TaxinetConfig:
     filter_controls: int = 21
     filter_refine: int = 11
     num_rollouts: int = 100_000
+    report_attack_reach: bool = True  # measure `attack_reach` (15 strong PGD runs) into metrics.json
     gan_latent_bound: float = 0.8
     gan_calibration_samples: int = 10_000
     gan_calibration_heading: float = 30.0  # |θ| range of the calibration samples (deg)
@@ -318,7 +319,7 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
                             "estimator_calibration": calibration},
         "guarantee": run_guarantee(bands.miss_probability, config.num_steps),
         "filters": per_filter,
-        "attack_reach": attack_reach(config, observe, estimator),
+        "attack_reach": attack_reach(config, observe, estimator) if config.report_attack_reach else None,
         "value_function": {"cached": cached, "hash": value_fn.hash, "seconds": value_time,
                            "grid": value_fn.grid.as_dict(), "assumption_1": assumptions.summary(),
                            **value_function_record("taxinet", value_fn)},
@@ -350,7 +351,7 @@ def unfiltered_departures(config: TaxinetConfig, starts=SWEEP_STARTS) -> list[bo
 def sweep_point(config: TaxinetConfig, out: Path) -> dict:
     """Returns one row of `guardian sweep taxinet`: the run from the paper's start, and the unfiltered
     aircraft from the `SWEEP_STARTS` too."""
-    metrics = run(config, out)
+    metrics = run(dataclasses.replace(config, report_attack_reach=False), out)
     none, guardian = metrics["filters"]["none"], metrics["filters"]["guardian"]
     others = unfiltered_departures(config)
     return {"unfiltered_leaves": none["left_runway"],

@@ -138,13 +138,72 @@ def miss_rate(bands: ErrorBands, true: np.ndarray, estimates: np.ndarray) -> dic
             "miss_probability": bands.miss_probability}
 
 
+def study(config, fresh_seed: int = 2, fresh_samples: int = 100_000) -> list[dict]:
+    """Returns, per error model ("held-out", "global", "bands") and region, the bounds, δ and the miss
+    rate on a fresh draw (`fresh_seed`; restricted to Ω* for "safe-set") of the render camera."""
+    from guardian.scenarios import taxinet
+
+    _, estimator, calibration = taxinet.make_camera(config)
+    value_fn = taxinet.build_value_function(config)[0]
+    fresh_true, fresh_estimates = error_draw(fresh_samples, fresh_seed, config.estimator)
+    rows = []
+    for model, region in (("held-out", "runway"), ("global", "runway"), ("bands", "runway"),
+                          ("global", "safe-set"), ("bands", "safe-set")):
+        variant = dataclasses.replace(config, error_model=model, error_region=region)
+        bands, source = taxinet.error_model(variant, estimator, calibration, value_fn)
+        true, estimates = fresh_true, fresh_estimates
+        if region == "safe-set":
+            inside = in_safe_set(value_fn, true)
+            true, estimates = true[inside], estimates[inside]
+        rows.append({"model": model, "region": region, "source": source, "bands": bands.as_dict(),
+                     "errors_m_deg": bands.errors.round(3).tolist(), "fresh_draw": miss_rate(bands, true, estimates)})
+    return rows
+
+
+def ship(config) -> dict:
+    """Writes the config's drawn error models (both models, both regions) into the shipped file; returns them."""
+    from guardian.scenarios import taxinet
+
+    _, estimator, calibration = taxinet.make_camera(config)
+    value_fn = taxinet.build_value_function(config)[0]
+    shipped = json.loads(SHIPPED.read_text()) if SHIPPED.exists() else {}
+    for model in ("global", "bands"):
+        for region in ERROR_REGIONS:
+            variant = dataclasses.replace(config, error_model=model, error_region=region)
+            key = model_key(variant, value_fn.hash)
+            shipped.pop(cache.config_key(key), None)  # never ship a stale copy of itself
+            bands, _ = error_bands(variant, calibration, lambda n, s: error_draw(n, s, config.estimator), value_fn)
+            shipped[cache.config_key(key)] = {"settings": key, "model": bands.as_dict()}
+    SHIPPED.write_text(json.dumps(shipped, indent=1, sort_keys=True))
+    return shipped
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Draws (and caches) one error sample and prints its size, maximum error and time."""
+    """Draws (and caches) one error sample; with --ship writes the default models, with --study compares them."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=100_000)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--estimator", default="estimator_certified.npz")
+    parser.add_argument("--ship", action="store_true", help="write the default drawn models into " + SHIPPED.name)
+    parser.add_argument("--study", default=None, help="write the models' comparison (fresh-draw miss rates) here")
+    parser.add_argument("--miss-probability", type=float, default=None)
     args = parser.parse_args(argv)
+    from guardian.scenarios.taxinet import TaxinetConfig
+
+    config = TaxinetConfig(estimator=args.estimator)
+    if args.miss_probability is not None:
+        config = dataclasses.replace(config, miss_probability=args.miss_probability)
+    if args.ship:
+        ship(config)
+        print(f"wrote {SHIPPED}")
+        return
+    if args.study:
+        rows = study(config)
+        with open(args.study, "w") as f:
+            json.dump(rows, f, indent=1)
+        for row in rows:
+            print(row["model"], row["region"], row["errors_m_deg"], row["fresh_draw"])
+        return
     start = time.perf_counter()
     true, estimates = error_draw(args.samples, args.seed, args.estimator)
     errors = np.abs(estimates - true)
