@@ -158,3 +158,24 @@ def test_a_few_steps_of_the_closed_loop_with_crown_and_guardian():
     assert np.all(np.isin(codes[intervened], [ASSUMPTION_HELD, ASSUMPTION_FAILED]))
     assert np.all(codes[~intervened] == ASSUMPTION_NOT_CHECKED)
     assert np.all(np.asarray(decisions.phi_nominal)[~intervened] >= 0)
+
+
+def test_shipped_error_models_meet_their_miss_probability_and_are_found():
+    """The shipped drawn models (guardian/data/taxinet/error_models.json) each keep δ <= the δ they
+    were drawn for, and the runway's default settings find them without a draw."""
+    from guardian import cache
+    from guardian.error_model import ErrorBands
+    from guardian.scenarios import taxinet_errors
+
+    shipped = json.loads(taxinet_errors.SHIPPED.read_text())
+    assert shipped
+    for key, entry in shipped.items():
+        assert cache.config_key(entry["settings"]) == key
+        bands = ErrorBands.from_dict(entry["model"])
+        assert bands.miss_probability <= entry["settings"]["miss_probability"]
+        assert sum(c.num_samples for c in bands.calibrations) <= entry["settings"]["error_samples"]
+    _, estimator, calibration = taxinet.make_camera(taxinet.TaxinetConfig())
+    config = dataclasses.replace(taxinet.TaxinetConfig(), error_model="bands")
+    never = lambda num, seed: pytest.fail("the default bands model must not need a draw")
+    bands, source = taxinet_errors.error_bands(config, calibration, never, None)
+    assert source == "shipped" and len(bands.calibrations) == len(config.heading_bands) - 1

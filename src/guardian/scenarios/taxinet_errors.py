@@ -92,7 +92,7 @@ def model_key(config, value_hash: str | None) -> dict:
 def in_safe_set(value_fn, true_m_deg: np.ndarray) -> np.ndarray:
     """Returns whether each true state [p_y m, θ deg] (N, 2) lies in Ω* = {V >= 0} (off the grid: no)."""
     states = jnp.asarray(np.stack([true_m_deg[:, 0], np.deg2rad(true_m_deg[:, 1])], 1), jnp.float32)
-    return np.asarray(jax.jit(jax.vmap(value_fn))(states) >= 0.0)
+    return np.asarray(jax.jit(jax.vmap(value_fn.interpolate))(states) >= 0.0)
 
 
 def fit(config, true: np.ndarray, estimates: np.ndarray) -> ErrorBands:
@@ -109,7 +109,7 @@ def error_bands(config, calibration: dict, draw: Callable[[int, int], tuple], va
 
     `calibration` is the estimator's own record, `draw(num, seed)` returns (true, estimates) of a fresh
     draw, `value_fn` is V (used for "safe-set"). A hand-set `estimator_error` overrides everything and
-    has no miss probability (δ = 1)."""
+    has no miss probability (δ = 1). `value_fn` may be None unless the region is "safe-set"."""
     if config.estimator_error is not None:
         hand_set = ErrorCalibration(np.asarray(config.estimator_error, float), 0, 1.0, 0.0)
         return ErrorBands.single(hand_set), "set by hand"
@@ -117,7 +117,7 @@ def error_bands(config, calibration: dict, draw: Callable[[int, int], tuple], va
         return ErrorBands.single(ErrorCalibration.from_dict(calibration)), "held-out"
     if config.error_region not in ERROR_REGIONS:
         raise ValueError(f"error_region must be one of {ERROR_REGIONS}, got {config.error_region!r}")
-    key = cache.config_key(model_key(config, value_fn.hash))
+    key = cache.config_key(model_key(config, value_fn.hash if config.error_region == "safe-set" else None))
     shipped = json.loads(SHIPPED.read_text()) if SHIPPED.exists() else {}
     if key in shipped:
         return ErrorBands.from_dict(shipped[key]["model"]), "shipped"
