@@ -44,6 +44,7 @@ def test_sweep_runs_every_point_of_every_variant_in_order(tmp_path, toy_scenario
     assert [r["guardian.interventions"] for r in rows] == [5, 20, 5, 20, 15, 60, 15, 60]
     assert "guardian.trace" not in rows[0]  # only scalar leaves become columns
     assert json.loads((tmp_path / "v3_eps_0.2" / "metrics.json").read_text())["eps"] == 0.2
+    assert json.loads((tmp_path / "v3_eps_0.2" / "row.json").read_text()) == json.loads(json.dumps(rows[-1]))
     assert json.loads((tmp_path / "sweep.json").read_text())["rows"] == json.loads(json.dumps(rows))
     assert (tmp_path / "sweep.png").stat().st_size > 5_000
     table = (tmp_path / "sweep.md").read_text()

@@ -48,7 +48,10 @@ def sweep_unit(unit: tuple) -> dict:
     else:
         metrics = module.run(config, Path(out))
         row = flatten(metrics.get("summary") or metrics.get("filters", {}))
-    return {"variant": variant, "eps": float(config.eps), **row}
+    row = {"variant": variant, "eps": float(config.eps), **row}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "row.json").write_text(json.dumps(to_jsonable(row), indent=2))  # kept if the sweep is cut short
+    return row
 
 
 def parse_value(text: str, default):
