@@ -78,6 +78,7 @@ REFUSED = {
         r"the_node.*only constant padding"),
     "ceil mode pooling": (lambda: _single("MaxPool", ["x"], [], ["N", 1, 4, 4], ["N", 1, 2, 2], kernel_shape=[2, 2],
                                           strides=[2, 2], ceil_mode=1), r"the_node.*ceil_mode"),
+    "elu with alpha above 1": (lambda: _single("Elu", ["x"], [], ["N", 3], ["N", 3], alpha=2.0), r"the_node' \(Elu\).*alpha must be in"),
     "unsupported operator": (lambda: _single("Softmax", ["x"], [], ["N", 3], ["N", 3]),
                              r"the_node.*unsupported operator 'Softmax'"),
 }

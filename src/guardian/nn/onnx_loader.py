@@ -180,7 +180,10 @@ def load_onnx(path: str | Path) -> Network:
             continue
         if not any(isinstance(arg, Tensor) for arg in args):
             raise ValueError(f"{where}: an operator on constants only is not supported (fold it before export)")
-        tensors[node.output[0]] = CONVERTERS[op](build, node, attrs, args, where)
+        try:
+            tensors[node.output[0]] = CONVERTERS[op](build, node, attrs, args, where)
+        except (TypeError, ValueError) as err:  # a layer refusing its parameters, or shapes that do not fit
+            raise ValueError(str(err) if str(err).startswith(where) else f"{where}: {err}") from err
     outputs = [o.name for o in graph.output]
     if len(outputs) != 1 or outputs[0] not in tensors or tensors[outputs[0]].node != len(build.layers):
         raise ValueError(f"ONNX graph outputs {outputs} must be one tensor, computed by the graph's last layer")
