@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from guardian import nn
-from guardian.scenarios import taxinet, taxinet_train
+from guardian.scenarios import taxinet, taxinet_camera, taxinet_train
 
 COLUMNS = ("weight", "seed", "e_m_deg", "crown_p50_m", "edge_needed_m", "edge_pgd_m", "edge_crown_m",
            "unfiltered_left", "guardian_left", "guardian_interventions", "assumption_2_held",
@@ -59,13 +59,13 @@ def study_row(weight: float, seed: int, rollouts: int, out: Path) -> dict:
 
 def gan_error_by_heading(samples: int = 40_000, limits=(5.0, 10.0, 15.0, 20.0, 30.0), seed: int = 5) -> list[dict]:
     """Returns, per |θ| limit (deg), TinyTaxiNet's max and 99.9th-percentile error [m, deg] on
-    `taxinet.gan_samples` over |θ| <= 30°."""
+    `taxinet_camera.gan_samples` over |θ| <= 30°."""
     import jax
 
     config = taxinet.TaxinetConfig(camera="gan")
-    folder = taxinet.models_dir(config)
-    generator, estimator = nn.load(folder / taxinet.GENERATOR_FILE), nn.load(folder / taxinet.TINY_TAXINET_FILE)
-    true, estimates = taxinet.gan_samples(config, generator, estimator, jax.random.PRNGKey(seed), samples, 30.0)
+    folder = taxinet_camera.models_dir(config)
+    generator, estimator = nn.load(folder / taxinet_camera.GENERATOR_FILE), nn.load(folder / taxinet_camera.TINY_TAXINET_FILE)
+    true, estimates = taxinet_camera.gan_samples(config, generator, estimator, jax.random.PRNGKey(seed), samples, 30.0)
     errors = np.abs(estimates - true)
     rows = []
     for limit in limits:

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from guardian.scenarios import taxinet, taxinet_control
+from guardian.scenarios import taxinet, taxinet_camera, taxinet_control
 
 QUICK = taxinet.TaxinetConfig(
     num_steps=15, num_rollouts=2000, attack_iterations=5, grid_cross_track_nodes=41, grid_heading_nodes=21,
@@ -43,7 +43,7 @@ def test_render_camera_quick_run(tmp_path):
 @pytest.mark.slow
 def test_gan_camera_quick_run(tmp_path, shared_dir):
     models = shared_dir / "models"
-    if not (models / taxinet.GENERATOR_FILE).is_file():
+    if not (models / taxinet_camera.GENERATOR_FILE).is_file():
         pytest.skip("published TaxiNet models absent")
     # the authors' error buffer (1.5 m, 12°): X̄ small enough for Theorem 1's assumptions here
     config = dataclasses.replace(QUICK, camera="gan", models_dir=str(models), estimator_error=(1.5, 12.0))

@@ -491,7 +491,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
     """Returns the runway scenario's loop (3-D plant, (p_y, θ) filter, CROWN X̄ on camera pixels in
     [0, 1]), with `planted_bug` planted in the filter where given; initial down-track positions are
     drawn from [0, 1000] m."""
-    from guardian.scenarios import taxinet
+    from guardian.scenarios import taxinet, taxinet_camera
     from guardian.systems.taxi import plant_disturbance_box
 
     config = taxinet.TaxinetConfig() if config is None else config
@@ -511,7 +511,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
 
     return AuditProblem(loop, system, value_fn, assumptions, plant_disturbance_box(),
                         filter_state=lambda x: x[1:], lift=lift, observation_lower=0.0, observation_upper=1.0,
-                        initial_region=taxinet.calibrated_region(config))
+                        initial_region=taxinet_camera.calibrated_region(config))
 
 
 def landmarks_problem(**kwargs) -> AuditProblem:

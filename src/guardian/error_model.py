@@ -115,6 +115,11 @@ class BandedBounder:
         """Returns the estimator network."""
         return self.bounder.network
 
+    @property
+    def miss_probability(self) -> float:
+        """Returns δ of the error model: the per-observation probability that X̄ misses the true state."""
+        return self.bands.miss_probability
+
     def with_method(self, method: str, **budget) -> "BandedBounder":
         """Returns the same error model over another verification method."""
         return BandedBounder(self.bounder.with_method(method, **budget), self.bands)
