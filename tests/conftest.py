@@ -1,4 +1,4 @@
-"""Shared test fixtures: a per-session artefact cache and the path to ../shared."""
+"""Shared test fixtures: a per-session artefact cache, the path to ../shared, a local Ray instance."""
 
 import os
 from pathlib import Path
@@ -29,3 +29,19 @@ def shared_dir():
     if not SHARED.is_dir():
         pytest.skip("../shared is not present")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def ray_executor(isolated_cache):
+    """Returns the ExecutorConfig of a local Ray instance with 2 CPUs started here (no outside
+    service; skips where Ray is not installed); its workers import guardian and the test modules."""
+    ray = pytest.importorskip("ray")
+    from guardian.executor import ExecutorConfig
+
+    tests = str(Path(__file__).resolve().parent)
+    mp = pytest.MonkeyPatch()
+    mp.setenv("PYTHONPATH", os.pathsep.join(p for p in (tests, os.environ.get("PYTHONPATH")) if p))
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    yield ExecutorConfig(kind="ray", retries=2)
+    ray.shutdown()
+    mp.undo()

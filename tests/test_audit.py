@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from guardian import audit
+from guardian.audit import adversary
+from guardian.audit.summary import _width_summary
 from guardian.scenarios.scalar import ScalarConfig
 
 CONFIG = ScalarConfig(grid_nodes=301)  # a coarser V than the scenario's, same system
@@ -21,8 +23,14 @@ def problems():
     return {name: audit.scalar_problem(CONFIG, filter_name=name) for name in ("guardian", "hj")}
 
 
-def test_guardian_survives_a_small_campaign(problems):
-    result = audit.campaign(problems["guardian"], **CAMPAIGN)
+@pytest.fixture(scope="module")
+def sound_campaign(problems):
+    """The small campaign against GUARDIAN, run here (the local executor, one batch)."""
+    return audit.campaign(problems["guardian"], **CAMPAIGN)
+
+
+def test_guardian_survives_a_small_campaign(sound_campaign):
+    result = sound_campaign
     assert result["attempts"] == 200 and result["steps"] == 200 * 60
     assert result["violations"] == 0 and result["omega_exits"] == 0 and result["guarantee_failures"] == 0
     assert result["interventions"] > 0  # the adversary made the filter act
@@ -37,6 +45,39 @@ def test_guardian_survives_a_small_campaign(problems):
     widths = result["state_set_width"]
     assert widths["first_step_median_violating"] is None  # no violating attempt to describe
     assert 0 < widths["all_steps_median"][0] < float("inf") and 0 < widths["first_step_median"][0] < float("inf")
+
+
+TIMINGS = ("seconds", "first_batch_seconds_incl_compile", "batch_seconds", "batch_size", "executor")
+
+
+def counts(result: dict) -> dict:
+    """Returns a campaign's result without its timings and how it ran: what must not depend on that."""
+    return {k: v for k, v in result.items() if k not in TIMINGS}
+
+
+def test_a_campaign_does_not_depend_on_its_batch_size(problems, sound_campaign):
+    """Every draw of attempt i comes from (seed, i): three batches of 80 (the last one padded) give
+    the counts and metrics of one batch of 200."""
+    batched = audit.campaign(problems["guardian"], **{**CAMPAIGN, "batch_size": 80})
+    assert len(batched["batch_seconds"]) == 3
+    assert counts(batched) == counts(sound_campaign)
+
+
+@pytest.mark.slow
+def test_a_campaign_on_ray_gives_the_local_counts_and_metrics(ray_executor, sound_campaign):
+    """Two batches as Ray tasks on a local instance (2 workers, each rebuilding the problem from
+    its AuditSpec) merge to the local run's counts and metrics."""
+    spec = audit.AuditSpec("scalar", CONFIG)
+    on_ray = audit.campaign(spec, **{**CAMPAIGN, "batch_size": 100}, executor=ray_executor)
+    assert on_ray["executor"] == "ray" and len(on_ray["batch_seconds"]) == 2
+    assert counts(on_ray) == counts(sound_campaign)
+
+
+def test_a_ray_campaign_needs_its_problem_as_plain_values(problems, ray_executor):
+    with pytest.raises(ValueError, match="AuditSpec"):
+        audit.campaign(problems["guardian"], **CAMPAIGN, executor=ray_executor)
+    with pytest.raises(ValueError, match="scenario must be one of"):
+        audit.AuditSpec("nope")
 
 
 @pytest.mark.parametrize("bug", audit.PLANTED_BUGS)
@@ -86,7 +127,7 @@ def test_summarize_counts_guarantee_failures_only_under_the_premise_and_calibrat
 def test_the_adversary_sends_a_guarantee_breaking_candidate_first_then_keeps_the_premise_on_request():
     scores = jnp.array([0.5, -0.2, 0.1, jnp.nan])
     premise = jnp.array([True, False, True, False])
-    choose = lambda s, p, safe, keep: int(audit._choose(s, p, jnp.asarray(safe), jnp.asarray(keep)))
+    choose = lambda s, p, safe, keep: int(adversary._choose(s, p, jnp.asarray(safe), jnp.asarray(keep)))
     assert choose(scores, premise, True, False) == 1  # the worst of all
     assert choose(scores, premise, True, True) == 2  # the worst that keeps the premise
     assert choose(scores, jnp.zeros(4, bool), True, True) == 1  # none keeps it: the worst of all
@@ -104,7 +145,7 @@ def test_the_assumption_2_penalty_vanishes_only_where_the_node_check_passes():
     system = axis_system(disturbance_bound=0.5)
     value_fn = solve_discrete(system, Grid((-1.0, -6.0), (11.0, 6.0), (25, 25)), SolverConfig(tolerance=1e-4))[0]
     maps = assumption_maps(system, value_fn)
-    penalty = audit._assumption_2_penalty(maps)
+    penalty = adversary._assumption_2_penalty(maps)
     key = jax.random.PRNGKey(0)
     grid_lo, grid_hi = jnp.array([-1.0, -6.0]), jnp.array([11.0, 6.0])
     lower = jax.random.uniform(key, (300, 2), minval=grid_lo, maxval=grid_hi)
@@ -117,7 +158,7 @@ def test_the_assumption_2_penalty_vanishes_only_where_the_node_check_passes():
     failing = int(np.nonzero(~held)[0][0])
     grad_lower, grad_upper = jax.grad(lambda lo, hi: penalty(box(lo, hi)), argnums=(0, 1))(lower[failing], upper[failing])
     assert np.any(np.asarray(grad_lower) < 0) or np.any(np.asarray(grad_upper) > 0)  # shrinking the box lowers it
-    assert float(audit._assumption_2_penalty(None)(box(lower[0], upper[0]))) == 0.0
+    assert float(adversary._assumption_2_penalty(None)(box(lower[0], upper[0]))) == 0.0
 
 
 def test_pgd_on_the_premise_objective_lowers_it_through_the_estimator(problems):
@@ -129,35 +170,40 @@ def test_pgd_on_the_premise_objective_lowers_it_through_the_estimator(problems):
     observation = loop.observe(x, jax.random.PRNGKey(1))
     prior = loop.no_prior(observation)
     hostile = dataclasses.replace(loop, nominal=lambda x_hat, t: 0.5 + 0.5 * x_hat[0])  # toward the edge x = 1
-    loss = audit._premise_objective(problem, hostile, x, observation, 0.0, prior)
+    loss = adversary._premise_objective(problem, hostile, x, observation, 0.0, prior)
     zero = jnp.zeros_like(observation)
     grad = jax.jit(jax.grad(loss))(zero)
     assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
     eps = jnp.full(observation.shape, loop.eps)
-    moved = jax.jit(lambda start: audit._pgd(problem, loss, observation, start, eps, 10))(zero)
+    moved = jax.jit(lambda start: adversary._pgd(problem, loss, observation, start, eps, 10))(zero)
     assert float(jax.jit(loss)(moved)) < float(jax.jit(loss)(zero))
     assert np.all(np.abs(np.asarray(moved)) <= loop.eps + 1e-6)
 
 
 def test_width_summary_counts_non_finite_widths_as_infinite():
     widths = np.array([[[1.0], [5.0]], [[np.nan], [2.0]], [[3.0], [np.inf]]])  # (attempts, steps, n)
-    summary = audit._width_summary(widths, np.array([True, True, False]))
+    summary = _width_summary(widths, np.array([True, True, False]))
     assert summary["first_step_median"] == [3.0]  # median of 1, inf, 3
     assert summary["first_step_median_violating"] == [float("inf")]  # median of 1 and inf
     assert summary["all_steps_median"] == [4.0]  # median of 1, 5, inf, 2, 3, inf
 
 
-def test_initial_states_lie_in_the_safe_set_and_some_near_its_boundary(problems):
+def test_initial_states_lie_in_the_safe_set_some_near_its_boundary_and_depend_on_the_index_alone(problems):
     problem = problems["guardian"]
-    states = audit.initial_states(problem, jax.random.PRNGKey(0), 400, audit.AdversaryConfig())
+    states, near = audit.initial_states(problem, 0, np.arange(400), audit.AdversaryConfig())
     values = np.asarray(jax.vmap(problem.value_fn.interpolate)(states))
+    near = np.asarray(near)
     assert np.all(values >= 0)
-    uniform, near = values[:200], values[200:]  # half uniform in Ω*, half from its lowest decile of V
-    assert near.max() <= np.quantile(uniform, 0.25)
+    assert 150 < near.sum() < 250  # boundary_fraction 0.5, drawn per attempt
+    assert values[near].max() <= np.quantile(values[~near], 0.25)  # from Ω*'s lowest decile of V
+    again, _ = audit.initial_states(problem, 0, np.arange(390, 410), audit.AdversaryConfig())
+    np.testing.assert_array_equal(np.asarray(again)[:10], np.asarray(states)[390:])
+    other, _ = audit.initial_states(problem, 1, np.arange(390, 400), audit.AdversaryConfig())
+    assert not np.array_equal(np.asarray(other), np.asarray(states)[390:])  # another seed, other states
 
 
-def small_scalar_family(cache_dir=None, planted_bug=None):
-    return audit.scalar_problem(CONFIG, cache_dir, planted_bug=planted_bug)
+def small_scalar_family(config=None, cache_dir=None, filter_name="guardian", planted_bug=None):
+    return audit.scalar_problem(CONFIG, cache_dir, filter_name, planted_bug)
 
 
 def test_run_audit_writes_the_report_and_refuses_unknown_scenarios(tmp_path, monkeypatch):
@@ -168,6 +214,8 @@ def test_run_audit_writes_the_report_and_refuses_unknown_scenarios(tmp_path, mon
     assert written["assumption_1"]["assumption_1_holds_at_boundary"] and written["planted_bug"] is None
     with pytest.raises(ValueError, match="scenario"):
         audit.run_audit("nope", 10, tmp_path)
+    with pytest.raises(SystemExit):
+        audit.main(["scalar", "--out", str(tmp_path), "--executor", "dask"])
 
 
 def test_guardian_audit_plants_a_bug_on_request_and_fails(tmp_path, monkeypatch):

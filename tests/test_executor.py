@@ -2,7 +2,6 @@
 retried, and one that fails after its retries is reported with every other unit's result."""
 
 import argparse
-import os
 from pathlib import Path
 
 import pytest
@@ -25,17 +24,6 @@ def flaky(unit):
     if attempts < failures_before_success:
         raise RuntimeError(f"planted failure on attempt {attempts + 1}")
     return value
-
-
-@pytest.fixture(scope="module")
-def ray_executor():
-    """A local Ray instance with 2 CPUs, started here; the workers import this test module."""
-    ray = pytest.importorskip("ray")
-    tests = str(Path(__file__).resolve().parent)
-    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (tests, os.environ.get("PYTHONPATH")) if p)
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    yield ExecutorConfig(kind="ray", retries=2)
-    ray.shutdown()
 
 
 def units(num=7):

@@ -1,0 +1,7 @@
+"""`python -m guardian.audit SCENARIO --trials N --out DIR`."""
+
+import sys
+
+from guardian.audit.campaign import main
+
+sys.exit(main())
