@@ -223,3 +223,34 @@ def test_guardian_audit_plants_a_bug_on_request_and_fails(tmp_path, monkeypatch)
     assert audit.main(["scalar", "--trials", "50", "--out", str(tmp_path), "--planted-bug", "value_shifted_up"]) == 1
     written = json.loads((tmp_path / "audit.json").read_text())
     assert written["planted_bug"] == "value_shifted_up" and written["guarantee_failures"] > 0
+
+
+SHARDED_CAMPAIGN = """
+import json, jax
+from guardian import audit
+from guardian.scenarios.scalar import ScalarConfig
+result = audit.campaign(audit.scalar_problem(ScalarConfig(grid_nodes=301)), trials=45, horizon=15, seed=2,
+                        batch_size=45, adversary=audit.AdversaryConfig(pgd_iterations=2))
+print(json.dumps({"devices": jax.device_count(), **result}))
+"""
+
+
+@pytest.mark.slow
+def test_a_batch_sharded_across_two_host_devices_gives_the_single_device_counts():
+    """The same small campaign in a process with 1 and with 2 host devices (45 attempts: uneven
+    shards) gives the same counts and metrics."""
+    import os
+    import subprocess
+    import sys
+
+    def launch(devices):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
+        return subprocess.Popen([sys.executable, "-c", SHARDED_CAMPAIGN], env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    outputs = []
+    for process in [launch(1), launch(2)]:
+        stdout, stderr = process.communicate(timeout=600)
+        assert process.returncode == 0, stderr[-2000:]
+        outputs.append(json.loads(stdout.strip().splitlines()[-1]))
+    assert [o.pop("devices") for o in outputs] == [1, 2]
+    assert counts(outputs[0]) == counts(outputs[1]) and outputs[0]["attempts"] == 45

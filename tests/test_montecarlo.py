@@ -88,3 +88,49 @@ def test_starts_restricted_to_the_safe_set_of_v():
     assert np.all(np.abs(result.sample_paths[:, 0]) <= 1.0)
     unrestricted = replay_rollouts(system, np.zeros(T), boxes(lower, upper), jax.random.PRNGKey(2), 1000)
     assert abs(unrestricted.departures / 1000 - 0.5) < 0.06
+
+
+SHARDED_REPLAY = """
+import json, jax, jax.numpy as jnp, numpy as np
+from guardian.montecarlo import replay_rollouts
+from guardian.reach import Grid, ValueFunction
+from guardian.sets import Box
+from guardian.systems.taxi import taxi_system
+system, T = taxi_system(), 25
+rng = np.random.default_rng(4)
+lower = np.c_[rng.uniform(-11, 9, T), rng.uniform(-0.5, 0.3, T)]
+upper = lower + np.c_[rng.uniform(0.1, 3, T), rng.uniform(0.01, 0.3, T)]
+box = Box.tree_unflatten(None, (jnp.asarray(lower, jnp.float32), jnp.asarray(upper, jnp.float32)))
+grid = Grid((-12.0, -1.0), (12.0, 1.0), (25, 9))
+xs, ys = np.meshgrid(grid.coordinates(0), grid.coordinates(1), indexing="ij")
+value_fn = ValueFunction(grid, jnp.asarray(8.0 - np.abs(xs) - 4 * np.abs(ys), jnp.float32))
+controls = rng.uniform(system.control_lower, system.control_upper, T)
+runs = [replay_rollouts(system, controls, box, jax.random.PRNGKey(7), 3001, 40, value_fn=value_fn, devices=devices)
+        for devices in (jax.devices()[:1], None)]
+fields = ("min_constraint", "envelope_lower", "envelope_upper", "sample_paths")
+print(json.dumps({"devices": [r.num_devices for r in runs], "counts": [[r.num_rollouts, r.departures, r.rejected_starts] for r in runs],
+                  "equal": {f: bool(np.array_equal(getattr(runs[0], f), getattr(runs[1], f))) for f in fields}}))
+"""
+
+
+def test_rollouts_sharded_across_two_host_devices_give_the_single_device_result():
+    """In a process with 2 host devices the replay (3,001 rollouts: uneven shards; starts restricted
+    to V >= 0) runs on both and returns the single-device result exactly."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    run = subprocess.run([sys.executable, "-c", SHARDED_REPLAY], env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    assert result["devices"] == [1, 2]
+    assert result["counts"][0] == result["counts"][1] and result["counts"][0][2] > 0  # some starts rejected
+    assert all(result["equal"].values()), result["equal"]
+
+
+def test_a_single_device_is_unsharded():
+    from guardian.sharding import rollout_sharding
+
+    assert rollout_sharding(jax.devices()[:1]) is None

@@ -9,6 +9,10 @@ rollouts are batched with vmap inside one lax.scan over time.
 Theorem 1 assumes x_0 ∈ Ω* = {V >= 0}. Given `value_fn`, x'_0 is drawn from X̄_0 ∩ Ω* by rejection
 (`oversample` × num_rollouts candidates, the first num_rollouts accepted ones kept); rollouts
 whose start is rejected are reported apart and never counted as departures.
+
+Where there is more than one JAX device (`devices`, default all local ones), the rollouts are
+sharded across them along the rollout axis (`guardian.sharding`); the result is the single-device
+one. One device: unsharded.
 """
 
 from __future__ import annotations
@@ -22,14 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian.sets import Box
+from guardian.sharding import constrain, rollout_sharding
 from guardian.systems.base import ControlAffineSystem
 
 
 @dataclass(frozen=True)
 class MonteCarloResult:
     """Outcome of the replay: departures out of num_rollouts, per-rollout min of c, the envelope
-    of all rollouts per step (lower/upper (T+1, n)), a few sample paths (K, T+1, n), and the wall
-    time (s) of the compiled replay and of its compilation."""
+    of all rollouts per step (lower/upper (T+1, n)), a few sample paths (K, T+1, n), the wall
+    time (s) of the compiled replay and of its compilation, and the devices it ran on."""
 
     num_rollouts: int
     departures: int
@@ -40,13 +45,14 @@ class MonteCarloResult:
     sample_paths: np.ndarray
     wall_time_s: float
     compile_time_s: float
+    num_devices: int = 1
 
     def summary(self) -> dict:
         """Returns the JSON-able headline numbers."""
         return {"num_rollouts": self.num_rollouts, "departures": self.departures,
                 "rejected_starts": self.rejected_starts,
                 "min_margin": float(np.min(self.min_constraint)), "wall_time_s": self.wall_time_s,
-                "compile_time_s": self.compile_time_s}
+                "compile_time_s": self.compile_time_s, "num_devices": self.num_devices}
 
 
 def project(x: jax.Array, box: Box) -> jax.Array:
@@ -65,13 +71,15 @@ def _initial_states(first, key, num_rollouts, value_fn, oversample):
     return candidates[order], accepted[order]
 
 
-def _replay(system, controls, lower, upper, key, num_rollouts, num_paths, value_fn, oversample):
+def _replay(system, controls, lower, upper, key, num_rollouts, num_paths, value_fn, oversample, sharding):
     """Returns (min c per rollout (N,), accepted starts (N,), envelope lower, upper (T+1, n),
-    sample paths (K, T+1, n)); rejected starts get min c = +inf and stay out of the envelope."""
+    sample paths (K, T+1, n)); rejected starts get min c = +inf and stay out of the envelope.
+    `sharding` (None: one device) splits the rollout axis of the states and disturbances."""
+    shard = constrain(sharding)
     first = Box.tree_unflatten(None, (lower[0], upper[0]))
     key_init, key_dist = jax.random.split(key)
     x0, accepted = _initial_states(first, key_init, num_rollouts, value_fn, oversample)
-    x0 = jnp.where(accepted[:, None], x0, x0[0])
+    x0, accepted = shard(jnp.where(accepted[:, None], x0, x0[0])), shard(accepted)
     constraint = jax.vmap(system.constraint)
     num_steps = controls.shape[0]
     # X̄_{t+1} for t = 0..T-2; the last successor is not projected (an infinite box).
@@ -81,9 +89,9 @@ def _replay(system, controls, lower, upper, key, num_rollouts, num_paths, value_
     def step(carry, inputs):
         x, worst = carry
         u, lo, hi, k = inputs
-        d = system.sample_disturbance(k, (num_rollouts,))
+        d = shard(system.sample_disturbance(k, (num_rollouts,)))
         box = Box.tree_unflatten(None, (lo, hi))
-        x = jax.vmap(lambda s, dist: project(system.step(s, u, dist), box))(x, d)
+        x = shard(jax.vmap(lambda s, dist: project(system.step(s, u, dist), box))(x, d))
         worst = jnp.minimum(worst, constraint(x))
         return (x, worst), (x.min(axis=0), x.max(axis=0), x[:num_paths])
 
@@ -105,9 +113,11 @@ def replay_rollouts(
     num_paths: int = 200,
     value_fn=None,
     oversample: int = 4,
+    devices=None,
 ) -> MonteCarloResult:
     """Returns the replay of `controls` (T,) through the state sets X̄_t (Box, leaves (T, n)),
-    starting in X̄_0 ∩ {value_fn >= 0} when `value_fn` is given.
+    starting in X̄_0 ∩ {value_fn >= 0} when `value_fn` is given, sharded across `devices`
+    (default: every local device; `guardian.sharding`).
 
     The wall time covers sampling, simulation and counting; compilation is timed apart.
     """
@@ -119,14 +129,15 @@ def replay_rollouts(
                          f"{system.state_dim}), got {lower.shape}")
     num_paths = min(num_paths, num_rollouts)
     replay = partial(_replay, system, num_rollouts=int(num_rollouts), num_paths=int(num_paths),
-                     value_fn=value_fn, oversample=int(oversample))
+                     value_fn=value_fn, oversample=int(oversample), sharding=rollout_sharding(devices))
     start = time.perf_counter()
     compiled = jax.jit(replay).lower(controls, lower, upper, key).compile()
     compile_time = time.perf_counter() - start
     start = time.perf_counter()
     worst, accepted, lo_env, hi_env, paths = jax.block_until_ready(compiled(controls, lower, upper, key))
     wall = time.perf_counter() - start
+    num_devices = len(worst.sharding.device_set)
     worst, accepted = np.asarray(worst), np.asarray(accepted)
     return MonteCarloResult(int(np.sum(accepted)), int(np.sum(worst < 0)), int(np.sum(~accepted)),
                             worst[accepted], np.asarray(lo_env),
-                            np.asarray(hi_env), np.asarray(paths), float(wall), float(compile_time))
+                            np.asarray(hi_env), np.asarray(paths), float(wall), float(compile_time), num_devices)

@@ -3,7 +3,7 @@ by an executor (a local loop or Ray tasks) and merged in index order; `run_audit
 
 Every random draw of attempt i (its initial state, hostile nominal controller, premise-keeping mode,
 time offset, rollout key) comes from (seed, i) alone, so the counts do not depend on the batch size
-or on where a batch ran.
+or on where a batch ran; within a process a batch is sharded across the local JAX devices.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from guardian.audit.problem import AdversaryConfig, AuditProblem, campaign_keys,
 from guardian.audit.summary import summarize
 from guardian.executor import ExecutorConfig, add_executor_arguments, executor_from_args, map_units
 from guardian.scenarios.common import to_jsonable
+from guardian.sharding import constrain, rollout_sharding
 
 
 @dataclass(frozen=True)
@@ -63,8 +64,11 @@ def attempt_draws(problem: AuditProblem, adversary: AdversaryConfig, seed: int, 
 
 @functools.lru_cache(maxsize=8)
 def _compiled_attempts(problem: AuditProblem, adversary: AdversaryConfig, horizon: int):
-    """Returns the jitted batch of attempts (x0s, keys, hostile, time offsets, keep_premise) -> records."""
-    return jax.jit(jax.vmap(lambda x0, key, h, t0, k: attempt(problem, adversary, x0, key, horizon, h, t0, k)))
+    """Returns the jitted batch of attempts (x0s, keys, hostile, time offsets, keep_premise) -> records,
+    sharded across the local devices where there are several (`guardian.sharding`)."""
+    shard = constrain(rollout_sharding())
+    batch = jax.vmap(lambda x0, key, h, t0, k: attempt(problem, adversary, x0, key, horizon, h, t0, k))
+    return jax.jit(lambda *inputs: batch(*(shard(a) for a in inputs)))
 
 
 def run_batch(batch: AttemptBatch) -> dict:
