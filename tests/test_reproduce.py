@@ -41,3 +41,40 @@ def test_a_headless_browser_loads_every_image(report):
     loaded = re.search(r'data-images-loaded="(\d+)/(\d+)"', result.stdout)
     assert loaded, result.stderr[-1000:]
     assert loaded.group(1) == loaded.group(2) and int(loaded.group(2)) >= 1
+
+
+def test_an_experiment_lost_after_its_retries_is_reported_and_the_others_still_run(tmp_path, monkeypatch):
+    """A unit that raises (as a lost worker would) is retried, then reported in the report as failed,
+    with its claims not run; the other experiments' results are kept."""
+    from guardian import reproduce
+    from guardian.executor import ExecutorConfig
+
+    calls = []
+
+    def run_experiment(unit):
+        calls.append(unit.name)
+        if unit.name == "scalar-0.1":
+            raise RuntimeError("worker lost")
+        return {"name": unit.name, "title": "t", "seconds": 1.0, "error": None, "figures": [],
+                "claims": [{"claim": "c", "this_run": "1", "holds": True}]}
+
+    monkeypatch.setattr(reproduce, "run_experiment", run_experiment)
+    summary = reproduce.run(tmp_path, only=["scalar-0.1", "scalar-0.2"], executor=ExecutorConfig(retries=1))
+    assert calls == ["scalar-0.1", "scalar-0.1", "scalar-0.2"]
+    lost, kept = summary["experiments"]
+    assert lost["name"] == "scalar-0.1" and lost["error"] == "unit failed: RuntimeError: worker lost"
+    assert lost["claims"] and not any(c["holds"] for c in lost["claims"])
+    assert kept["claims"][0]["holds"] and "1 of" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_reproduce_on_ray_gives_the_local_claims(report, ray_executor, tmp_path):
+    from guardian import reproduce
+
+    on_ray = reproduce.run(tmp_path, quick=True, only=["scalar-0.1"], executor=ray_executor)
+    local = json.loads((report / "report.json").read_text())
+    # every claim and number but the latency ones (wall-clock timings differ between runs)
+    strip = lambda summary: [(e["name"], e["error"], e["figures"], [(c["claim"], c["this_run"], c["holds"])
+                                                                    for c in e["claims"] if " ms" not in c["claim"]])
+                             for e in summary["experiments"]]
+    assert strip(on_ray) == strip(local)

@@ -14,6 +14,7 @@ import logging
 import sys
 from pathlib import Path
 
+from guardian.executor import add_executor_arguments, executor_from_args
 from guardian.runtime import use_synchronous_dispatch
 from guardian.scenarios.certification import CERTIFIED_SCENARIOS
 
@@ -132,7 +133,8 @@ def _bench(args) -> int:
 
 def _reproduce(args) -> int:
     from guardian import reproduce
-    summary = reproduce.run(Path(args.out), quick=args.quick, cache_dir=args.cache_dir, only=args.only)
+    summary = reproduce.run(Path(args.out), quick=args.quick, cache_dir=args.cache_dir, only=args.only,
+                            executor=executor_from_args(args))
     claims = [c for e in summary["experiments"] for c in e["claims"]]
     print(f"{sum(c['holds'] for c in claims)} of {len(claims)} claims hold; wrote {args.out}/report.html")
     return 0
@@ -175,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     repro.add_argument("--quick", action="store_true", help="smaller grids, fewer rollouts (minutes)")
     repro.add_argument("--cache-dir", default=None)
     repro.add_argument("--only", nargs="+", default=None, help="run only these experiments")
+    add_executor_arguments(repro)
     repro.set_defaults(handler=_reproduce)
     audit = sub.add_parser("audit", help="an adversarial soundness campaign against GUARDIAN",
                            add_help=False)

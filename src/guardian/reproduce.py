@@ -3,6 +3,9 @@
 Writes DIR/report.md and DIR/report.html (every figure, one claim table per experiment with the
 paper's claim, this run's number and whether it holds, the machine, versions and wall times).
 `quick` uses smaller grids, fewer trajectories and rollouts so the whole run takes minutes.
+The experiments are independent units (`ExperimentUnit`) run by an executor (local, or Ray tasks:
+`--executor ray`); each writes into DIR/NAME, so on a cluster DIR must be on a filesystem that every
+node sees.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from guardian.progress import progress
+from guardian.executor import ExecutorConfig, UnitFailures, map_units
 from guardian.scenarios.common import environment, write_json
 
 log = logging.getLogger(__name__)
@@ -231,6 +234,23 @@ EXPERIMENTS: list[Experiment] = [
 ]
 
 
+@dataclass(frozen=True)
+class ExperimentUnit:
+    """One experiment of a reproduction as plain values: its name in EXPERIMENTS, the report's
+    directory, quick or full size, the artefact cache directory."""
+
+    name: str
+    out: str
+    quick: bool
+    cache_dir: str | None
+
+
+def run_experiment(unit: ExperimentUnit) -> dict:
+    """Returns the experiment's result: its claims against this run, figures, wall time, error."""
+    experiment = next(e for e in EXPERIMENTS if e.name == unit.name)
+    return _run_experiment(experiment, Path(unit.out), unit.quick, unit.cache_dir)
+
+
 def _run_experiment(experiment: Experiment, out: Path, quick: bool, cache_dir) -> dict:
     import importlib
     module = importlib.import_module(experiment.module)
@@ -253,6 +273,14 @@ def _run_experiment(experiment: Experiment, out: Path, quick: bool, cache_dir) -
     figures = sorted(p.relative_to(out).as_posix() for p in (out / experiment.name).glob("*.png"))
     return {"name": experiment.name, "title": experiment.title, "seconds": seconds, "error": error,
             "claims": claims, "figures": figures}
+
+
+def _lost(experiment: Experiment, trace: str) -> dict:
+    """Returns the result of an experiment whose unit failed after its retries (a lost worker)."""
+    error = trace.strip().splitlines()[-1] if trace.strip() else "unit failed"
+    return {"name": experiment.name, "title": experiment.title, "seconds": 0.0, "error": f"unit failed: {error}",
+            "claims": [{"claim": c.text, "this_run": "not run", "holds": False} for c in experiment.claims],
+            "figures": []}
 
 
 def _markdown(results: list[dict], env: dict, total: float, quick: bool) -> str:
@@ -302,13 +330,20 @@ def _html(results: list[dict], env: dict, total: float, quick: bool) -> str:
     return "\n".join(parts)
 
 
-def run(out: Path, quick: bool = False, cache_dir=None, only: list[str] | None = None) -> dict:
-    """Runs every experiment (or those named in `only`); writes the reports into `out`."""
+def run(out: Path, quick: bool = False, cache_dir=None, only: list[str] | None = None,
+        executor: ExecutorConfig | None = None) -> dict:
+    """Runs every experiment (or those named in `only`) as units of `executor` (default local);
+    writes the reports into `out`."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     chosen = [e for e in EXPERIMENTS if not only or e.name in only]
-    results = [_run_experiment(e, out, quick, cache_dir) for e in progress(chosen, "experiments")]
+    units = [ExperimentUnit(e.name, str(out), quick, None if cache_dir is None else str(cache_dir)) for e in chosen]
+    try:
+        results = map_units(run_experiment, units, executor, "experiments")
+    except UnitFailures as failures:
+        lost = {index: trace for index, _, trace in failures.failures}
+        results = [_lost(e, lost[i]) if i in lost else r for i, (e, r) in enumerate(zip(chosen, failures.results))]
     total = time.perf_counter() - start
     env = environment()
     (out / "report.md").write_text(_markdown(results, env, total, quick))
