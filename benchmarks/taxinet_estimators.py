@@ -1,5 +1,6 @@
 """How the runway result depends on the trained estimator:
-`python benchmarks/taxinet_estimators.py [--weights 0 0.05] [--seeds 0 1 2 3] [--rollouts 10000] [--out DIR]`.
+`python benchmarks/taxinet_estimators.py [--weights 0 0.05] [--seeds 0 1 2 3] [--rollouts 10000] [--out DIR]
+[--executor ray --address auto]`.
 
 For every (IBP penalty weight, seed) it trains the procedural camera's estimator with
 `guardian.scenarios.taxinet_train.train` (weight 0: plain regression), runs the runway scenario
@@ -8,7 +9,9 @@ calibrated error e, the CROWN width at ε, how far PGD and CROWN move the nomina
 operating point at the runway edge (and how far it must move for the unfiltered aircraft to
 leave), whether either run left the runway, GUARDIAN's Monte Carlo departures and Assumption 2.
 Writes DIR/estimators.json and DIR/estimators.md (default benchmarks/out/); the trained
-networks are kept in DIR/networks/. About 75 s per row on 2 cores.
+networks are kept in DIR/networks/. About 75 s per row on 2 cores. The rows are independent units
+of an executor (`guardian.executor`: a local loop, or Ray tasks with `--executor ray`; on a cluster
+DIR must be on a filesystem every node sees); the table is in (weight, seed) order wherever they ran.
 
 `--gan-errors` instead measures the published TinyTaxiNet's error on generator images by heading
 range (`gan_error_by_heading`; needs ../shared/models) and writes DIR/gan_errors.json.
@@ -23,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from guardian import nn
+from guardian.executor import add_executor_arguments, executor_from_args, map_units
 from guardian.scenarios import taxinet, taxinet_train
 
 COLUMNS = ("weight", "seed", "e_m_deg", "crown_p50_m", "edge_needed_m", "edge_pgd_m", "edge_crown_m",
@@ -30,8 +34,11 @@ COLUMNS = ("weight", "seed", "e_m_deg", "crown_p50_m", "edge_needed_m", "edge_pg
            "monte_carlo_departures", "state_set_width_median_m")
 
 
-def study_row(weight: float, seed: int, rollouts: int, out: Path) -> dict:
-    """Returns one row of the study: trains (or reloads) the estimator, runs the scenario."""
+def study_row(unit: tuple[float, int, int, str]) -> dict:
+    """Returns one row of the study, unit (weight, seed, rollouts, out directory): trains (or
+    reloads) the estimator, runs the scenario."""
+    weight, seed, rollouts, out = unit
+    out = Path(out)
     path = out / "networks" / f"estimator_w{weight}_s{seed}.npz"
     if not path.exists():
         net, metadata = taxinet_train.train(taxinet_train.TrainingConfig(penalty_weight=weight, seed=seed))
@@ -84,6 +91,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rollouts", type=int, default=10_000)
     parser.add_argument("--out", default=str(Path(__file__).resolve().parent / "out"))
     parser.add_argument("--gan-errors", action="store_true", help="only the published pair's error table")
+    add_executor_arguments(parser)
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -92,11 +100,9 @@ def main(argv: list[str] | None = None) -> None:
         (out / "gan_errors.json").write_text(json.dumps(rows, indent=2))
         print("\n".join(json.dumps(row) for row in rows))
         return
-    rows = []
-    for weight in args.weights:
-        for seed in args.seeds:
-            rows.append(study_row(weight, seed, args.rollouts, out))
-            print(json.dumps(rows[-1]), flush=True)
+    units = [(weight, seed, args.rollouts, str(out)) for weight in args.weights for seed in args.seeds]
+    rows = map_units(study_row, units, executor_from_args(args), "estimator study rows")
+    print("\n".join(json.dumps(row) for row in rows), flush=True)
     (out / "estimators.json").write_text(json.dumps(rows, indent=2))
     table = ["| " + " | ".join(COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
     table += ["| " + " | ".join(str(row[c]) for c in COLUMNS) + " |" for row in rows]
