@@ -73,9 +73,11 @@ def test_a_campaign_on_ray_gives_the_local_counts_and_metrics(ray_executor, soun
     assert counts(on_ray) == counts(sound_campaign)
 
 
-def test_a_ray_campaign_needs_its_problem_as_plain_values(problems, ray_executor):
+def test_a_ray_campaign_needs_its_problem_as_plain_values(problems):
+    from guardian.executor import ExecutorConfig
+
     with pytest.raises(ValueError, match="AuditSpec"):
-        audit.campaign(problems["guardian"], **CAMPAIGN, executor=ray_executor)
+        audit.campaign(problems["guardian"], **CAMPAIGN, executor=ExecutorConfig(kind="ray"))
     with pytest.raises(ValueError, match="scenario must be one of"):
         audit.AuditSpec("nope")
 

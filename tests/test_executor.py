@@ -2,9 +2,12 @@
 retried, and one that fails after its retries is reported with every other unit's result."""
 
 import argparse
+import tempfile
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from guardian.executor import ExecutorConfig, UnitFailures, add_executor_arguments, executor_from_args, map_units
 
@@ -49,6 +52,25 @@ def test_local_reports_a_unit_that_fails_after_its_retries(tmp_path):
     assert index == 1 and unit == work[1] and "planted failure on attempt 3" in trace
     assert caught.value.results == ["ok", None, "late"]  # the other units still ran
     assert (tmp_path / "bad").read_text() == "3"  # 1 + 2 retries
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.integers(0, 4), max_size=6), st.integers(0, 3))
+def test_local_keeps_exactly_the_units_that_succeed_within_their_retries(failures_before_success, retries):
+    """Unit i fails its first k_i attempts: with r retries its result is kept iff k_i <= r, every
+    other unit is reported once, in index order, and each unit ran min(k_i, r) + 1 times."""
+    with tempfile.TemporaryDirectory() as folder:
+        work = [(f"{folder}/{i}", k, f"value {i}") for i, k in enumerate(failures_before_success)]
+        expected = [value if k <= retries else None for _, k, value in work]
+        try:
+            results = map_units(flaky, work, ExecutorConfig(retries=retries))
+            assert all(k <= retries for k in failures_before_success)
+        except UnitFailures as caught:
+            assert [index for index, _, _ in caught.failures] == \
+                [i for i, k in enumerate(failures_before_success) if k > retries]
+            results = caught.results
+        assert results == expected
+        assert [int(Path(path).read_text()) for path, _, _ in work] == [min(k, retries) + 1 for _, k, _ in work]
 
 
 def test_config_refuses_unknown_executors_and_negative_retries():
