@@ -103,3 +103,20 @@ def test_ray_retries_a_failing_unit_and_reports_one_that_always_fails(ray_execut
     assert index == 1 and unit == work[1] and "planted failure on attempt 3" in trace
     assert caught.value.results == ["retried", None, "ok"]
     assert (tmp_path / "retried").read_text() == "3" and (tmp_path / "bad").read_text() == "3"
+
+
+@pytest.mark.slow
+def test_a_sweep_on_ray_gives_the_local_rows(ray_executor, tmp_path):
+    """`guardian sweep`'s points as Ray tasks (a small scalar sweep, 2 ε) merge to the local rows,
+    every column but the wall-clock latencies."""
+    import dataclasses
+
+    from guardian import sweep
+    from guardian.scenarios import scalar
+
+    tiny = dataclasses.replace(scalar.ScalarConfig(), duration=1.0, grid_nodes=101)
+    rows = [sweep.run_sweep("scalar", tiny, [0.05, 0.2], tmp_path / kind, executor=executor)["rows"]
+            for kind, executor in (("local", None), ("ray", ray_executor))]
+    untimed = lambda row: {k: v for k, v in row.items() if "time" not in k}
+    assert [untimed(r) for r in rows[0]] == [untimed(r) for r in rows[1]]
+    assert [r["eps"] for r in rows[1]] == [0.05, 0.2] and len(untimed(rows[1][0])) > 5
