@@ -179,3 +179,16 @@ def test_shipped_error_models_meet_their_miss_probability_and_are_found():
     never = lambda num, seed: pytest.fail("the default bands model must not need a draw")
     bands, source = taxinet_errors.error_bands(config, calibration, never, None)
     assert source == "shipped" and len(bands.calibrations) == len(config.heading_bands) - 1
+
+
+def test_the_config_files_are_the_profiles_they_name():
+    from pathlib import Path
+
+    from guardian.cli import load_config
+
+    folder = Path(__file__).resolve().parents[1] / "configs"
+    authors = load_config(taxinet, str(folder / "taxinet_authors.toml"))
+    assert authors == dataclasses.replace(taxinet.TaxinetConfig(), **taxinet.AUTHORS_PROFILE)
+    hash(authors)  # an AuditSpec holds it: it must hash (lists become tuples)
+    drawn = load_config(taxinet, str(folder / "taxinet_global_error.toml"))
+    assert drawn.error_model == "global" and drawn.miss_probability == 1e-4

@@ -64,7 +64,7 @@ def load_config(module, path: str | None):
     if unknown:
         raise SystemExit(f"{path}: unknown settings {sorted(unknown)} for {cls.__name__}; "
                          f"known: {sorted(known)}")
-    return cls(**data)
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # frozen configs hash
 
 
 def _run(args) -> int:

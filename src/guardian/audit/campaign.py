@@ -121,10 +121,15 @@ def campaign(problem: AuditSpec | AuditProblem, trials: int, horizon: int, seed:
 
 def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | None = None,
               batch_size: int | None = None, cache_dir=None, planted_bug: str | None = None,
-              executor: ExecutorConfig | None = None) -> dict:
-    """Runs the campaign on `scenario` (a key of FAMILIES; GUARDIAN with `planted_bug` where
-    given) with `executor`, writes out/audit.json, returns it."""
-    spec = AuditSpec(scenario, planted_bug=planted_bug, cache_dir=None if cache_dir is None else str(cache_dir))
+              executor: ExecutorConfig | None = None, config=None) -> dict:
+    """Runs the campaign on `scenario` (a key of FAMILIES, with its scenario `config`, None: the
+    default; GUARDIAN with `planted_bug` where given) with `executor`, writes out/audit.json, returns it.
+
+    Where the loop's bounder states its error model's miss probability δ, the result records it
+    beside the audit's clean-estimate miss rate (the steps where the unattacked estimate is more
+    than e from the true state: δ's own event, but at the closed loop's states, not the calibration's)."""
+    spec = AuditSpec(scenario, config=config, planted_bug=planted_bug,
+                     cache_dir=None if cache_dir is None else str(cache_dir))
     _, default_horizon, default_batch = FAMILIES[scenario]
     problem = build_problem(spec)
     horizon = default_horizon if horizon is None else horizon
@@ -132,6 +137,11 @@ def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | Non
               **campaign(spec, trials, horizon, seed, batch_size or default_batch, executor=executor)}
     if problem.assumptions is not None:
         result["assumption_1"] = problem.assumptions.summary()
+    miss_probability = getattr(problem.loop.bounder, "miss_probability", None)
+    if miss_probability is not None:
+        steps = result["attempts"] * result["horizon"]
+        result["error_model"] = {"miss_probability": miss_probability,
+                                 "clean_estimate_miss_rate": result["clean_estimate_misses"] / steps}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "audit.json").write_text(json.dumps(to_jsonable(result), indent=2))
@@ -151,12 +161,18 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--planted-bug", choices=PLANTED_BUGS, default=None,
                         help="audit a deliberately unsound GUARDIAN (the campaign should fire)")
+    parser.add_argument("--config", default=None, help="the scenario's config: a TOML/JSON/YAML file (default: its defaults)")
     add_executor_arguments(parser)
     args = parser.parse_args(argv)
+    config = None
+    if args.config is not None:
+        from guardian.cli import load_config, scenario_module
+
+        config = load_config(scenario_module(args.scenario), args.config)
     result = run_audit(args.scenario, args.trials, args.out, args.seed, args.horizon, args.batch_size,
-                       args.cache_dir, args.planted_bug, executor_from_args(args))
+                       args.cache_dir, args.planted_bug, executor_from_args(args), config)
     keys = ("planted_bug", "attempts", "horizon", "violations", "omega_exits", "guarantee_steps", "guarantee_failures",
             "interventions_with_assumption_2", "interventions_without_assumption_2", "calibration_misses",
-            "calibration_miss_rate", "seconds")
+            "calibration_miss_rate", "clean_estimate_misses", "seconds")
     print(json.dumps({k: result[k] for k in keys}, indent=2))
     return 0 if result["violations"] == 0 else 1
