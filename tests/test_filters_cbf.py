@@ -26,7 +26,8 @@ def box(lo, hi):
 
 def test_lie_derivatives_of_the_scalar_system():
     h, lf_h, lg_h = lie_derivatives(SYSTEM, unit_ball_barrier, jnp.array([0.5]))
-    np.testing.assert_allclose([h, lf_h, lg_h], [0.75, 0.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose([h, lf_h, lg_h[0]], [0.75, 0.0, -1.0], atol=1e-6)
+    assert lg_h.shape == (1,)  # one entry per input
 
 
 def test_closed_form_agrees_with_cvxpy_on_random_programs():

@@ -139,6 +139,12 @@ class Box:
         bits = (np.arange(2**n)[:, None] >> np.arange(n)[None, :]) & 1
         return jnp.where(bits.astype(bool), self.upper, self.lower)
 
+    def lattice(self, num: int) -> jax.Array:
+        """Returns the tensor lattice of `num` evenly spaced points per dimension, both bounds
+        included, shape (num**n, n) (first dimension slowest)."""
+        axes = [jnp.linspace(self.lower[i], self.upper[i], num) for i in range(self.lower.shape[0])]
+        return jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
+
     def sample(self, key: jax.Array, num: int) -> jax.Array:
         """Returns `num` points drawn uniformly from the box, shape (num, n)."""
         u = jax.random.uniform(key, (num, self.dim))

@@ -55,7 +55,8 @@ def fault_names(code: int) -> list[str]:
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class Decision:
-    """What a filter did at one step (every field a scalar array, or shape (m,) for m inputs).
+    """What a filter did at one step: the two controls have u_nominal's shape ((m,), or a scalar
+    for m = 1); every other field is a scalar array.
 
     `phi_nominal` = Φ(X̄, u_nominal), `phi_applied` = Φ(X̄, applied_control); NaN where the
     filter does not evaluate Φ (the pass-through). `fault` holds FAULT_* bits. `assumption_2` is
@@ -91,14 +92,15 @@ class SafetyFilter:
 
 @dataclass(frozen=True)
 class PassThrough(SafetyFilter):
-    """The unfiltered loop: applies u_nominal clipped to [u_lo, u_hi]; never evaluates Φ."""
+    """The unfiltered loop: applies u_nominal clipped to [u_lo, u_hi] (scalars, or shape (m,));
+    never evaluates Φ."""
 
-    control_lower: float
-    control_upper: float
+    control_lower: float | np.ndarray
+    control_upper: float | np.ndarray
     uses_state_set = False
 
     def step(self, state_set, u_nominal):
         u = jnp.clip(jnp.asarray(u_nominal, dtype=jnp.float32), self.control_lower, self.control_upper)
-        nan = jnp.full(u.shape, jnp.nan, dtype=u.dtype)
+        nan = jnp.full((), jnp.nan, dtype=u.dtype)
         return Decision(u, jnp.asarray(u_nominal, u.dtype), nan, nan,
-                        jnp.zeros(u.shape, bool), jnp.zeros(u.shape, jnp.int32))
+                        jnp.zeros((), bool), jnp.zeros((), jnp.int32))

@@ -63,12 +63,13 @@ def unit_ball_barrier(x: jax.Array) -> jax.Array:
 
 
 def lie_derivatives(system: ControlAffineSystem, barrier: Callable, x: jax.Array):
-    """Returns (h(x), L_f h(x), L_g h(x)) with f = (f_d(x, 0) - x)/Ts and g = g(x)/Ts (scalars)."""
+    """Returns (h(x), L_f h(x), L_g h(x)) with f = (f_d(x, 0) - x)/Ts and g = g(x)/Ts: h and L_f h
+    scalars, L_g h = ∇hᵀ g of shape (m,)."""
     ts = system.sampling_time
     h, grad = jax.value_and_grad(barrier)(x)
     drift = (system.drift(x, jnp.zeros_like(x)) - x) / ts
     gain = system.control_gain(x) / ts
-    return h, jnp.dot(grad, drift), jnp.dot(grad, gain)
+    return h, jnp.dot(grad, drift), grad @ gain
 
 
 def unit_ball_lipschitz(alpha, center, radius):
@@ -177,6 +178,8 @@ class CBFFilter(SafetyFilter):
     solver: str = "closed_form"
 
     def __post_init__(self):
+        if self.system.control_dim != 1:
+            raise ValueError(f"the CBF baselines take one control input, the system has {self.system.control_dim}")
         if self.solver not in ("closed_form", "cvxpy"):
             raise ValueError(f"solver must be 'closed_form' or 'cvxpy', got {self.solver!r}")
         if not self.alpha > 0:
@@ -237,6 +240,7 @@ class MRCBFFilter(CBFFilter):
 
     def constraint(self, center, radius, u_nominal):
         h, lf_h, lg_h = lie_derivatives(self.system, self.barrier, center)
+        lg_h = lg_h.reshape(())  # one input (checked at construction)
         e = jnp.max(radius)
         lip_lf_h, lip_lg_h, lip_alpha_h = self.lipschitz(self.alpha, center, radius)
         return CBFConstraint(lf_h + self.alpha * h - e * (lip_lf_h + lip_alpha_h), lg_h, e * lip_lg_h)
@@ -245,6 +249,7 @@ class MRCBFFilter(CBFFilter):
 def rcbf_constraint(system, barrier, alpha, x_hat, gamma1, gamma2) -> CBFConstraint:
     """Returns the R-CBF constraint L_f h + L_g h·u + α h - γ₁‖L_g h‖ - γ₂‖L_g h‖² >= 0 at x̂."""
     h, lf_h, lg_h = lie_derivatives(system, barrier, x_hat)
+    lg_h = lg_h.reshape(())  # one input (CBFFilter checks m = 1)
     a = lf_h + alpha * h - gamma1 * jnp.abs(lg_h) - gamma2 * lg_h ** 2
     return CBFConstraint(a, lg_h, jnp.zeros_like(a))
 

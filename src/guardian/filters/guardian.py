@@ -3,7 +3,10 @@
 Φ(X̄, u) = min_{s ∈ X̄, d ∈ D} V(f(s, u, d)) is computed soundly: f(X̄, u, D) is enclosed in a
 box by interval arithmetic and the exact minimum of V's interpolant over that box is taken. The
 filter passes u_nominal when Φ(X̄, u_nominal) >= 0, else applies u* = argmax_u Φ(X̄, u) found on
-a control lattice refined around its best point, ties broken toward u_nominal. The u* search
+a tensor lattice of the control box U ⊂ Rᵐ refined around its best point, ties broken toward
+u_nominal (one jitted search over a fixed `search_size()` = num_controls^m + num_refine^m + 1
+candidates, so its cost grows geometrically with m: 563 for m = 2 at the defaults 21 and 11;
+lower them for m >= 3). m = 1 is the same code with controls of shape (1,). The u* search
 runs over `ValueFunction.safe_hull(X̄)`, the part of X̄ that can hold a state in Ω*: Theorem 1
 assumes x_t ∈ Ω* (its induction hypothesis), and states of X̄ with V < 0 would make Φ flat in u
 (no control saves them), handing the choice to the tie-break.
@@ -50,26 +53,26 @@ class GuardianFilter(SafetyFilter):
     assumptions: AssumptionMaps | None = None  # given, each intervention checks Assumption 2 at X̄
 
     def successors(self, state_set: Box, controls: jax.Array) -> Box:
-        """Returns the enclosures f(X̄, u, D) for each of `controls` (K,), leaves (K, n)."""
-        return jax.vmap(lambda u: self.system.enclose(state_set, u))(controls)
+        """Returns the enclosures f(X̄, u, D) for each of `controls` (K, m), leaves (K, n)."""
+        return jax.vmap(lambda u: self.system.enclose(state_set, u))(self.system.as_controls(controls))
 
     def phis(self, state_set: Box, controls: jax.Array) -> jax.Array:
-        """Returns Φ(X̄, u) for each of `controls` (K,), shape (K,): a sound lower bound on
-        min V(f(s, u, d)) over s ∈ X̄, d ∈ D (-inf where f(X̄, u, D) leaves the grid)."""
+        """Returns Φ(X̄, u) for each of `controls` ((K, m), or (K,) for m = 1), shape (K,): a sound
+        lower bound on min V(f(s, u, d)) over s ∈ X̄, d ∈ D (-inf where f(X̄, u, D) leaves the grid)."""
         return self.value_fn.min_over_boxes(self.successors(state_set, controls))
 
     def phi(self, state_set: Box, u: jax.Array) -> jax.Array:
-        """Returns Φ(X̄, u) for one control (see `phis`)."""
-        return self.phis(state_set, jnp.reshape(u, (1,)))[0]
+        """Returns Φ(X̄, u) for one control (shape (m,), or a scalar for m = 1; see `phis`)."""
+        return self.phis(state_set, self.system.as_controls(u))[0]
 
     def _best(self, state_set, controls, u_nominal, off_grid):
-        """Returns (control, Φ) maximizing Φ over `controls`.
+        """Returns (control, Φ) maximizing Φ over `controls` (K, m).
 
-        Ties are broken toward u_nominal, except where X̄ leaves the grid (`off_grid`): there Φ
-        often cannot tell controls apart, and the tie goes to the control whose successor box has
-        the highest V at its centre (the most conservative choice), then toward u_nominal. Where
-        every successor box leaves the grid (all Φ = -inf), the score is the minimum of V over the
-        successors' part inside the grid instead.
+        Ties are broken toward u_nominal (Euclidean distance), except where X̄ leaves the grid
+        (`off_grid`): there Φ often cannot tell controls apart, and the tie goes to the control
+        whose successor box has the highest V at its centre (the most conservative choice), then
+        toward u_nominal. Where every successor box leaves the grid (all Φ = -inf), the score is
+        the minimum of V over the successors' part inside the grid instead.
         """
         phis = self.phis(state_set, controls)
         grid_box = self.value_fn.grid.box
@@ -80,41 +83,59 @@ class GuardianFilter(SafetyFilter):
         centre_value = jax.vmap(lambda b: self.value_fn.interpolate(b.center))(inside)
         second = jnp.where(near_best, jnp.where(off_grid, centre_value, 0.0), -jnp.inf)
         near_second = second >= jnp.max(second) - TIE_TOLERANCE
-        distance = jnp.where(near_second, jnp.abs(controls - u_nominal), jnp.inf)
+        offset = controls - u_nominal
+        distance = jnp.where(near_second, jnp.sqrt(jnp.sum(offset * offset, axis=-1)), jnp.inf)
         index = jnp.argmin(distance)
         return controls[index], score[index]
 
+    def search_size(self) -> int:
+        """Returns the number of controls the u* search evaluates Φ at: num_controls^m (the coarse
+        lattice) + num_refine^m (the local lattice) + 1 (the clipped u_nominal)."""
+        m = self.system.control_dim
+        return self.num_controls ** m + self.num_refine ** m + 1
+
     def safe_control(self, state_set: Box, u_nominal: jax.Array = 0.0,
                      off_grid: jax.Array = False) -> jax.Array:
-        """Returns u* ∈ argmax_u Φ(X̄, u) over a lattice refined around its best point."""
-        lo, hi = self.system.control_lower, self.system.control_upper
-        coarse = jnp.linspace(lo, hi, self.num_controls)
+        """Returns u* ∈ argmax_u Φ(X̄, u) in u_nominal's shape: the best of a coarse tensor lattice of
+        U (`num_controls` per input), then of a `num_refine`-per-input lattice over one coarse cell
+        on each side of that point, and u_nominal clipped to U (a fixed `search_size()` candidates)."""
+        control_shape = jnp.shape(u_nominal)
+        box = self.system.control_box
+        lo, hi = box.lower, box.upper
+        u_nominal = jnp.clip(self.system.as_control(u_nominal), lo, hi)
+        coarse = box.lattice(self.num_controls)
         u_coarse, _ = self._best(state_set, coarse, u_nominal, off_grid)
         spacing = (hi - lo) / (self.num_controls - 1)
-        fine = jnp.clip(jnp.linspace(u_coarse - spacing, u_coarse + spacing, self.num_refine), lo, hi)
-        candidates = jnp.concatenate([coarse, fine, jnp.clip(u_nominal, lo, hi)[None]])
+        local = Box.tree_unflatten(None, (u_coarse - spacing, u_coarse + spacing))
+        fine = jnp.clip(local.lattice(self.num_refine), lo, hi)
+        candidates = jnp.concatenate([coarse, fine, u_nominal[None]])
         u_star, _ = self._best(state_set, candidates, u_nominal, off_grid)
-        return u_star
+        return u_star.reshape(control_shape)
 
     def step(self, state_set: Box, u_nominal: jax.Array) -> Decision:
         """Returns the Decision: u_nominal if Φ(X̄, u_nominal) >= 0 (also for an X̄ partly off the
         grid), else u* (argmax Φ over the safe hull of X̄, where Assumption 2 is checked given
-        `assumptions`), with FAULT_OFF_GRID where it intervened on an X̄ that leaves the grid."""
+        `assumptions`), with FAULT_OFF_GRID where it intervened on an X̄ that leaves the grid.
+
+        u_nominal has m elements (a scalar for m = 1); the Decision's controls have its shape.
+        A u_nominal with any non-finite element is never passed (FAULT_INVALID_NOMINAL).
+        """
         if state_set.lower.shape != (self.system.state_dim,):
             raise ValueError(f"state_set must have {self.system.state_dim} dimensions, "
                              f"got a box of shape {state_set.lower.shape}")
         grid_box = self.value_fn.grid.box
-        if jnp.size(u_nominal) != 1:
-            raise ValueError(f"GuardianFilter.step: u_nominal must have one element, got shape {jnp.shape(u_nominal)}")
-        u_nominal = jnp.asarray(u_nominal, dtype=jnp.float32).reshape(())
+        m = self.system.control_dim
+        if jnp.size(u_nominal) != m:
+            raise ValueError(f"GuardianFilter.step: u_nominal must have {m} element(s), got shape {jnp.shape(u_nominal)}")
+        control_shape = jnp.shape(u_nominal)
+        u_nominal = self.system.as_control(jnp.asarray(u_nominal, dtype=jnp.float32))
         valid = state_set.is_valid()
         lower = jnp.where(valid, state_set.lower, grid_box.lower).astype(jnp.float32)
         upper = jnp.where(valid, state_set.upper, grid_box.upper).astype(jnp.float32)
         state_set = Box.tree_unflatten(None, (lower, upper))
         on_grid = grid_box.contains_box(state_set)
-        nominal_ok = jnp.isfinite(u_nominal)
-        u_nom = jnp.clip(jnp.where(nominal_ok, u_nominal, 0.0),
-                         self.system.control_lower, self.system.control_upper)
+        nominal_ok = jnp.all(jnp.isfinite(u_nominal))
+        u_nom = self.system.clip_control(jnp.where(nominal_ok, u_nominal, 0.0))
         phi_nominal = jnp.where(nominal_ok, self.phi(state_set, u_nom), -jnp.inf)
         intervene = ~(phi_nominal >= 0)
 
@@ -122,7 +143,7 @@ class GuardianFilter(SafetyFilter):
 
         def intervention():  # the u* search runs only on steps that need it (outside vmap)
             hull = self.value_fn.safe_hull(state_set).clip_to(grid_box)
-            u_star = self.safe_control(hull, u_nom, ~on_grid)
+            u_star = self.safe_control(hull, u_nom, ~on_grid).astype(jnp.float32)
             held = not_checked if self.assumptions is None else \
                 jnp.where(self.assumptions.assumption_2(hull), ASSUMPTION_HELD, ASSUMPTION_FAILED)
             return u_star, self.phi(state_set, u_star), jnp.int32(held)
@@ -132,7 +153,8 @@ class GuardianFilter(SafetyFilter):
         fault = (jnp.where(valid, FAULT_NONE, FAULT_INVALID_STATE_SET)
                  | jnp.where(on_grid | ~intervene, FAULT_NONE, FAULT_OFF_GRID)
                  | jnp.where(nominal_ok, FAULT_NONE, FAULT_INVALID_NOMINAL)).astype(jnp.int32)
-        return Decision(applied, u_nominal, phi_nominal, phi_applied, intervene, fault, assumption_2)
+        return Decision(applied.reshape(control_shape), u_nominal.reshape(control_shape), phi_nominal,
+                        phi_applied, intervene, fault, assumption_2)
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,12 +17,6 @@ from guardian.filters.guardian import GuardianFilter
 from guardian.sets import Box
 
 
-def box_lattice(box: Box, num: int) -> jax.Array:
-    """Returns the tensor lattice of `num` points per dimension spanning the box, (num**n, n)."""
-    axes = [jnp.linspace(box.lower[i], box.upper[i], num) for i in range(box.lower.shape[0])]
-    return jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(axes))
-
-
 @dataclass(frozen=True, eq=False)
 class SampledGuardianFilter(GuardianFilter):
     """GUARDIAN with the authors' sampled Φ (unsound): same search, Φ from lattice samples."""
@@ -31,13 +25,13 @@ class SampledGuardianFilter(GuardianFilter):
     num_disturbances: int = 15
 
     def phis(self, state_set: Box, controls: jax.Array) -> jax.Array:
-        """Returns, per control (K,), the minimum of V(f(s, u, d)) over the state and disturbance
-        lattices, shape (K,)."""
-        states = box_lattice(state_set, self.num_states)
-        disturbances = box_lattice(self.system.disturbance, self.num_disturbances)
+        """Returns, per control (controls (K, m), or (K,) for m = 1), the minimum of V(f(s, u, d))
+        over the state and disturbance lattices, shape (K,)."""
+        states = state_set.lattice(self.num_states)
+        disturbances = self.system.disturbance.lattice(self.num_disturbances)
 
         def phi(u):
             successors = jax.vmap(lambda s: jax.vmap(lambda d: self.system.step(s, u, d))(disturbances))(states)
             return jnp.min(jax.vmap(self.value_fn.interpolate)(successors.reshape(-1, states.shape[1])))
 
-        return jax.vmap(phi)(controls)
+        return jax.vmap(phi)(self.system.as_controls(controls))

@@ -49,7 +49,7 @@ class Certificate:
     """What `certify` found for {V >= 0} (cells, certified fraction) and the smallest level c >= 0
     at which {V >= c} certifies (None: no nonempty superlevel set does); `seconds` of wall time.
 
-    `witness_lower`, `witness_upper` (W, n) and `witness_controls` (W,) are the boxes and the control
+    `witness_lower`, `witness_upper` (W, n) and `witness_controls` (W, m) are the boxes and the control
     that certify them at level 0: together they cover the certified cells' part of {V >= 0}.
     """
 
@@ -116,7 +116,9 @@ def _scorer(system: ControlAffineSystem, controls: jax.Array):
 
 def _score_all(score, value_fn, lower, upper):
     """Returns `score` over every box in chunks of CHUNK (padded), as numpy arrays."""
-    parts = [[np.zeros(0, np.float32)] * 3]  # so that no boxes give empty arrays
+    chunk = np.zeros((CHUNK, lower.shape[1]), np.float32)
+    shapes = jax.eval_shape(score, value_fn, chunk, chunk)
+    parts = [[np.zeros((0,) + r.shape[1:], r.dtype) for r in shapes]]  # so that no boxes give empty arrays
     for start in range(0, lower.shape[0], CHUNK):
         lo, hi = lower[start:start + CHUNK], upper[start:start + CHUNK]
         pad = CHUNK - lo.shape[0]
@@ -220,7 +222,7 @@ def _smallest_level(failing: list[tuple[float, float]], step: float) -> float:
 
 
 def _witness(layers: list[_Layer], certified: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Returns the boxes (W, n) × 2 and controls (W,) that certify the `certified` cells at level 0."""
+    """Returns the boxes (W, n) × 2 and controls (W, m) that certify the `certified` cells at level 0."""
     lowers, uppers, controls = [], [], []
     reached = certified
     for depth, layer in enumerate(layers):

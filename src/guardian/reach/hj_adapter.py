@@ -4,7 +4,9 @@ The discrete map x⁺ = f_d(x, d) + g(x) u is read as a forward-Euler step of
     ẋ = (f_d(x, 0) - x) / Ts + (g(x) / Ts) u + (∂f_d/∂d / Ts) d,
 which is exact in the limit Ts → 0 for systems written as x⁺ = x + Ts·(...), as all of this
 project's are. The backward reachable tube of {c < 0} is then solved with the control
-maximizing and the disturbance minimizing the value.
+maximizing and the disturbance minimizing the value; U ⊂ Rᵐ is the system's control box
+(hj_reachability's optimal control of a box for a control-affine Hamiltonian: each input at the
+bound the sign of ∇Vᵀ g_i picks).
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ class _ContinuousDynamics(hj.ControlAndDisturbanceAffineDynamics):
         super().__init__(
             control_mode="max",
             disturbance_mode="min",
-            control_space=hj.sets.Box(jnp.array([system.control_lower]), jnp.array([system.control_upper])),
+            control_space=hj.sets.Box(jnp.asarray(system.control_box.lower, jnp.float32),
+                                      jnp.asarray(system.control_box.upper, jnp.float32)),
             disturbance_space=hj.sets.Box(jnp.asarray(D.lower), jnp.asarray(D.upper)),
         )
 
@@ -37,7 +40,7 @@ class _ContinuousDynamics(hj.ControlAndDisturbanceAffineDynamics):
         return (self.system.drift(state, zero) - state) / self.system.sampling_time
 
     def control_jacobian(self, state, time):
-        return (self.system.control_gain(state) / self.system.sampling_time)[:, None]
+        return self.system.control_gain(state) / self.system.sampling_time  # (n, m)
 
     def disturbance_jacobian(self, state, time):
         zero = jnp.zeros(self.system.state_dim)

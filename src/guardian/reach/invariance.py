@@ -1,9 +1,8 @@
 """Sets derived from V: the safe set Ω* = {V >= 0} and the one-step invariant set Ω̄*.
 
 Ω̄* = {x : min_{u ∈ U, d ∈ D} V(f(x, u, d)) >= 0}. Because f is affine in u, the union over
-u ∈ U of the enclosures f({x}, u, D) lies in the hull of those at u_lo and u_hi (for enclosures
-of the form F_d(X, D) + G(X)·u, whose extremes are at the ends of U), so membership is tested
-soundly on that hull.
+u ∈ U of the successors f(x, u, D) lies in the hull of the enclosures at U's 2^m corners
+(`ControlAffineSystem.enclose_control_box`), so membership is tested soundly on that hull.
 """
 
 from __future__ import annotations
@@ -19,9 +18,7 @@ from guardian.systems.base import ControlAffineSystem
 
 def all_controls_enclosure(system: ControlAffineSystem, state_set: Box) -> Box:
     """Returns a box containing f(s, u, d) for every s in state_set, u in U and d in D."""
-    low = system.enclose(state_set, system.control_lower)
-    high = system.enclose(state_set, system.control_upper)
-    return Box.tree_unflatten(None, (jnp.minimum(low.lower, high.lower), jnp.maximum(low.upper, high.upper)))
+    return system.enclose_control_box(state_set, system.control_box)
 
 
 def one_step_invariant_mask(system: ControlAffineSystem, value_fn: ValueFunction, points) -> jax.Array:

@@ -1,11 +1,11 @@
 """The discrete-time HJ dynamic program of the paper's eq. (programming), iterated to a fixed point.
 
-    V_k(x) = min( c(x), max_{u ∈ U} min_{d ∈ D} V_{k+1}(f(x, u, d)) ),   V_T = c.
+    V_k(x) = min( c(x), max_{u ∈ U} min_{d ∈ D} V_{k+1}(f(x, u, d)) ),   V_T = c,   U ⊂ Rᵐ a box.
 
 The inner minimum over d is taken soundly: f({x}, u, D) is enclosed in a box and the exact
 minimum of the interpolant of V_{k+1} over that box is used, so the computed V never exceeds
-the value of the interpolated game. The maximum over u is over a lattice that includes both
-control bounds.
+the value of the interpolated game. The maximum over u is over a tensor lattice of U
+(`num_controls` per input, both bounds included: num_controls^m controls per node).
 
 Optionally (`SolverConfig.successor_margin` = r > 0) every successor box is inflated by r on each
 side: V is then the value of the same game against D ⊕ [-r, r] per step, so {V >= 0} is a smaller
@@ -51,15 +51,16 @@ class SolveReport:
 
 
 def control_lattice(system: ControlAffineSystem, num: int) -> jnp.ndarray:
-    """Returns `num` evenly spaced controls from u_lo to u_hi (both included), shape (num,)."""
+    """Returns the tensor lattice of `num` evenly spaced values per input from u_lo to u_hi (both
+    included), shape (num**m, m)."""
     if num < 2:
         raise ValueError(f"num_controls must be >= 2 to include both bounds, got {num}")
-    return jnp.linspace(system.control_lower, system.control_upper, num)
+    return system.control_box.lattice(num)
 
 
 def successor_boxes(system: ControlAffineSystem, state_boxes: Box, controls: jax.Array) -> Box:
     """Returns the enclosures f(X, u, D) for every state box X (leaves (N, n)) and control u
-    (shape (C,)), leaves (N, C, n)."""
+    (shape (C, m)), leaves (N, C, n)."""
     def per_box(lower, upper):
         return jax.vmap(lambda u: system.enclose(Box.tree_unflatten(None, (lower, upper)), u))(controls)
     return jax.vmap(per_box)(state_boxes.lower, state_boxes.upper)

@@ -77,7 +77,7 @@ class TaxiSystem(ControlAffineSystem):
 
     def control_gain(self, x):
         zero = jnp.zeros((), dtype=jnp.result_type(x, float))
-        return jnp.stack([zero, zero + self.sampling_time * self.speed / self.wheelbase])
+        return jnp.stack([zero, zero + self.sampling_time * self.speed / self.wheelbase])[:, None]
 
     def constraint(self, x):
         runway = self.half_width - jnp.abs(x[0])
@@ -88,6 +88,7 @@ class TaxiSystem(ControlAffineSystem):
     def enclose(self, state_box, u, disturbance_box=None):
         D = self.disturbance if disturbance_box is None else disturbance_box
         Ts = self.sampling_time
+        u = self.as_control(u)[0]
         sin_lo, sin_hi = interval_sin(state_box.lower[1], state_box.upper[1])
         lower = jnp.stack([
             state_box.lower[0] + Ts * (self.speed * sin_lo + D.lower[0]),
