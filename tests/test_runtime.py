@@ -60,7 +60,7 @@ def test_assumptions_match_the_papers_analysis_of_the_scalar_system():
     summary = maps.summary()
     assert summary["assumption_1_holds_at_boundary"]
     x = VALUE_FN.grid.coordinates(0)
-    mixed = x[np.asarray(maps.direction) == MIXED]
+    mixed = x[np.asarray(maps.direction)[:, 0] == MIXED]  # one input: direction (nodes, 1)
     # the paper: N(∂Ω*) = (-inf, -0.02] ∪ [0.02, inf); only the kink of V at 0 is excluded
     assert mixed.size > 0 and np.all(np.abs(mixed) <= 0.02)
     assert bool(maps.assumption_2(Box(np.array([-1.0]), np.array([-0.3]))))

@@ -18,7 +18,8 @@ from guardian.systems.scalar import scalar_system
 
 
 class SafetyFilterWrapper(gymnasium.ActionWrapper):
-    """Replaces each action (a scalar control) by GUARDIAN's filtered control."""
+    """Replaces each action (a control of m elements, in the action space's shape) by GUARDIAN's
+    filtered control; `info["guardian"]`'s controls are lists of m floats."""
 
     def __init__(self, env: gymnasium.Env, guardian: Guardian):
         super().__init__(env)
@@ -32,16 +33,17 @@ class SafetyFilterWrapper(gymnasium.ActionWrapper):
         return observation, info
 
     def action(self, action):
-        """Returns the filtered control for the agent's action, shape (1,)."""
-        self._decision = self.guardian.step(self._observation, float(np.asarray(action).reshape(())))
-        return np.array([float(self._decision.applied_control)], dtype=np.float32)
+        """Returns the filtered control for the agent's action, in the action's shape."""
+        action = np.asarray(action, dtype=np.float32)
+        self._decision = self.guardian.step(self._observation, action.ravel())
+        return np.asarray(self._decision.applied_control, dtype=np.float32).reshape(action.shape)
 
     def step(self, action):
         observation, reward, terminated, truncated, info = super().step(action)
         self._observation = observation
         decision = self._decision
-        info = {**info, "guardian": {"applied_control": float(decision.applied_control),
-                                     "nominal_control": float(decision.nominal_control),
+        info = {**info, "guardian": {"applied_control": np.ravel(decision.applied_control).tolist(),
+                                     "nominal_control": np.ravel(decision.nominal_control).tolist(),
                                      "intervened": bool(decision.intervened),
                                      "fault": int(decision.fault)}}
         return observation, reward, terminated, truncated, info

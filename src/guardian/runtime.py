@@ -74,21 +74,23 @@ class Guardian:
         if isinstance(self.safety_filter, GuardianFilter):
             widest = self.safety_filter.value_fn.grid.box
         else:
-            widest = Box.tree_unflatten(None, (jnp.full(1, jnp.nan), jnp.full(1, jnp.nan)))
+            dim = getattr(getattr(self.safety_filter, "system", None), "state_dim", 1)
+            widest = Box.tree_unflatten(None, (jnp.full(dim, jnp.nan), jnp.full(dim, jnp.nan)))
         return self.safety_filter.step(widest, u_nominal)
 
     def _faulted(self, u_nominal, code: int) -> Decision:
-        decision = self._fallback(jnp.float32(u_nominal))
+        decision = self._fallback(jnp.asarray(u_nominal, jnp.float32))
         return dataclasses.replace(decision, intervened=jnp.asarray(True), fault=decision.fault | code)
 
     def step(self, observation, u_nominal) -> Decision:
-        """Returns the Decision for one received observation (shape (n_y,)) and nominal control."""
+        """Returns the Decision for one received observation (shape (n_y,)) and nominal control
+        (shape (m,), or a scalar for m = 1; the Decision's controls have its shape)."""
         observation = np.asarray(observation, dtype=np.float32)
         if observation.shape != (self.observation_dim,) or not np.isfinite(observation).all():
             log.warning("invalid observation (shape %s): fallback control", observation.shape)
             return self._faulted(u_nominal, FAULT_INVALID_OBSERVATION)
         try:
-            return self._step(observation, jnp.float32(u_nominal))
+            return self._step(observation, jnp.asarray(u_nominal, jnp.float32))
         except Exception as error:  # a bounder fault must not crash the control loop
             log.error("state bounder failed (%s): fallback control", error)
             return self._faulted(u_nominal, FAULT_BOUNDER_ERROR)

@@ -2,5 +2,7 @@
 
 from guardian.systems.base import ControlAffineSystem, LinearSystem, pad_outward
 from guardian.systems.scalar import analytic_value, scalar_system
+from guardian.systems.unicycle import UnicycleSystem, unicycle_system
 
-__all__ = ["ControlAffineSystem", "LinearSystem", "pad_outward", "scalar_system", "analytic_value"]
+__all__ = ["ControlAffineSystem", "LinearSystem", "pad_outward", "scalar_system", "analytic_value",
+           "UnicycleSystem", "unicycle_system"]
