@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 
 from guardian.reach import Grid, SolverConfig, solve_continuous, solve_discrete
 from guardian.sets import Box
-from guardian.systems import analytic_value, scalar_system
+from guardian.systems import LinearSystem, analytic_value, scalar_system
 
 SYSTEM = scalar_system()
 GRID = Grid((-1.5,), (1.5,), (301,))
@@ -80,3 +80,35 @@ def test_a_successor_margin_must_be_finite_nonnegative_and_one_per_dimension():
     for margin in (-0.1, float("nan"), (0.1, 0.1)):
         with pytest.raises(ValueError, match="successor_margin"):
             solve_discrete(SYSTEM, GRID, SolverConfig(successor_margin=margin))
+
+
+def _two_input_cart(sampling_time: float = 0.05) -> LinearSystem:
+    """p' = v + u_2, v' = u_1 (|u_1| <= 1, |u_2| <= 0.5, |d| <= 1e-3) as x⁺ = A x + B u + E d, safe
+    |p| <= 1: braking with u_1 = -1 while u_2 = -0.5 keeps p <= 1 exactly when p + max(v - ½, 0)²/2 <= 1."""
+    Ts = sampling_time
+    return LinearSystem(sampling_time=Ts, control_lower=np.array([-1.0, -0.5]), control_upper=np.array([1.0, 0.5]),
+                        disturbance=Box(np.full(2, -1e-3), np.full(2, 1e-3)), A=np.array([[1.0, Ts], [0.0, 1.0]]),
+                        B=Ts * np.array([[0.0, 1.0], [1.0, 0.0]]), E=Ts * np.eye(2), offset=np.zeros(2),
+                        safe_box=Box(np.array([-1.0, -np.inf]), np.array([1.0, np.inf])))
+
+
+def test_dp_and_hj_reachability_agree_on_a_two_input_system():
+    system = _two_input_cart()
+    grid = Grid((-1.5, -2.0), (1.5, 2.0), (31, 41))
+    dp, report = solve_discrete(system, grid, SolverConfig(num_controls=3, tolerance=1e-4))
+    hj = solve_continuous(system, grid, horizon=3.0)
+    assert report.converged
+    p, v = (np.asarray(a) for a in np.moveaxis(np.asarray(grid.nodes()), -1, 0))
+    analytic = np.minimum(1 - p - np.maximum(v - 0.5, 0) ** 2 / 2, 1 + p - np.maximum(-v - 0.5, 0) ** 2 / 2)
+    dp_values, hj_values = np.asarray(dp.values), np.asarray(hj.values)
+    # both find the analytic safe set away from its boundary (0.1 m: two cells of Euler and grid error)
+    clear = (np.abs(v) <= 1.8) & (np.abs(analytic) > 0.1)
+    assert clear.sum() > 500
+    for values in (dp_values, hj_values):
+        np.testing.assert_array_equal(values[clear] >= 0, analytic[clear] >= 0)
+    # and inside it the two values agree within a cell (0.1 m); the second input matters: without it
+    # (u_2 = 0) braking from v = 1.5 needs 1.125 m, with it 0.5 m, so (p, v) = (0.3, 1.5) is safe
+    safe = (np.abs(v) <= 1.8) & (analytic > 0)
+    assert np.max(np.abs(dp_values - hj_values)[safe]) <= 0.1
+    node = (np.abs(p - 0.3) < 1e-6) & (np.abs(v - 1.5) < 1e-6)
+    assert dp_values[node][0] > 0 and hj_values[node][0] > 0
