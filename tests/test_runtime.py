@@ -1,10 +1,11 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from guardian.bounds import MonotoneBounder
 from guardian.filters import GuardianFilter, fault_names
-from guardian.reach import Grid, SolverConfig, solve_discrete
+from guardian.reach import Grid, SolverConfig, ValueFunction, solve_discrete
 from guardian.reach.assumptions import MIXED, assumption_maps
 from guardian.runtime import Guardian
 from guardian.scenarios.scalar import observe, perfect_estimator
@@ -67,3 +68,23 @@ def test_assumptions_match_the_papers_analysis_of_the_scalar_system():
     assert bool(maps.assumption_2(Box(np.array([0.2]), np.array([0.995]))))
     # a set reaching past Ω̄* on both sides has no single safe direction
     assert not bool(maps.assumption_2(Box(np.array([-0.995]), np.array([0.995]))))
+
+
+def test_step_takes_a_vector_control_and_its_faults_keep_the_shape():
+    from guardian.nn.network import Dense, Network
+    from guardian.systems import unicycle_system
+    from guardian.verify import CrownBounder
+
+    system = unicycle_system()
+    grid = Grid((-1.25, -1.25, -3.5), (1.25, 1.25, 3.5), (11, 11, 15))
+    value_fn = ValueFunction(grid, jnp.reshape(jax.vmap(system.constraint)(grid.nodes().reshape(-1, 3)), grid.shape))
+    bounder = CrownBounder(Network((Dense(jnp.eye(3), jnp.zeros(3)),), (3,)), jnp.full(3, 0.01))
+    guardian = Guardian(GuardianFilter(system, value_fn, num_controls=5, num_refine=3), bounder, 0.02, 3)
+    passing = guardian.step(np.zeros(3), np.array([0.5, 0.2]))
+    assert passing.applied_control.shape == (2,) and not bool(passing.intervened)
+    np.testing.assert_allclose(np.asarray(passing.applied_control), [0.5, 0.2], rtol=1e-6)
+    at_the_wall = guardian.step(np.array([0.97, 0.0, 0.0]), np.array([1.0, 0.0]))  # heading into x = 1
+    assert bool(at_the_wall.intervened) and float(at_the_wall.applied_control[0]) < 1.0
+    faulted = guardian.step(np.array([np.nan, 0.0, 0.0]), np.array([1.0, 0.0]))
+    assert "invalid_observation" in fault_names(int(faulted.fault))
+    assert faulted.applied_control.shape == (2,) and np.all(np.isfinite(np.asarray(faulted.applied_control)))

@@ -122,7 +122,8 @@ def _bench(args) -> int:
     from guardian import bench
     results = bench.run(Path(args.out), quick=args.quick, only=args.only)
     if args.only:
-        print(f"wrote {args.out}/verification_methods.json and {args.out}/verification_methods.md")
+        name = args.only.replace("-", "_")
+        print(f"wrote {args.out}/{name}.json and {args.out}/{name}.md")
         return 0
     print(f"wrote {args.out}/bench.json and {args.out}/performance.md "
           f"(sound Φ {results['sampled_phi']['sound_speedup']['intervening_step']:.0f}x faster than the "
@@ -191,8 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="run the benchmark suite")
     bench.add_argument("--out", default="out/bench")
     bench.add_argument("--quick", action="store_true", help="fewer repeats, smaller grids")
-    bench.add_argument("--only", choices=["verification-methods"], default=None,
-                       help="run one table alone: the verification methods' tightness and speed on the runway networks")
+    bench.add_argument("--only", choices=["verification-methods", "control-inputs"], default=None,
+                       help="run one table alone: the verification methods' tightness and speed on the runway "
+                            "networks, or the filter step's latency for m = 1, 2, 3 control inputs")
     bench.set_defaults(handler=_bench)
     cache_parser = sub.add_parser("cache", help="list or clear the artefact cache")
     cache_parser.add_argument("action", choices=["list", "clear"])
