@@ -80,3 +80,23 @@ def test_value_never_exceeds_the_constraint(value_fn):
     nodes = np.asarray(value_fn.grid.nodes()).reshape(-1, 2)
     constraint = np.asarray(jax.vmap(AXIS.constraint)(jnp.asarray(nodes)))
     assert np.all(np.asarray(value_fn.values).ravel() <= constraint + 1e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-5, 5), min_size=4, max_size=4), st.lists(st.floats(-5, 5), min_size=2, max_size=2),
+       st.lists(st.floats(0, 0.5), min_size=4, max_size=4), st.integers(0, 2**31 - 1))
+def test_the_joint_two_input_system_is_the_plant(x, u, radius, seed):
+    plant = double_integrator()
+    joint = plant.joint_system()
+    assert joint.control_dim == 2 and joint.state_dim == 4
+    x, u = jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)
+    d = plant.sample_disturbance(jax.random.PRNGKey(seed))
+    np.testing.assert_allclose(joint.step(x, u, d), plant.step(x, u, d), rtol=1e-6, atol=1e-6)
+    assert float(joint.constraint(x)) == pytest.approx(float(plant.constraint(x)), abs=1e-6)
+    # the joint enclosure is the per-axis enclosures side by side
+    box = Box(x - jnp.asarray(radius), x + jnp.asarray(radius))
+    enclosure = joint.enclose(box, u)
+    for i, (axis, dims) in enumerate(zip(plant.axes, AXIS_DIMS)):
+        part = axis.enclose(box.project(dims), u[i])
+        np.testing.assert_allclose(enclosure.lower[np.asarray(dims)], part.lower, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(enclosure.upper[np.asarray(dims)], part.upper, rtol=1e-6, atol=1e-6)

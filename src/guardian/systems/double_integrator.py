@@ -82,6 +82,23 @@ class DoubleIntegrator:
         """Returns c(x) = min over axes of the wall distance (m), >= 0 exactly on the safe square."""
         return jnp.minimum(*(axis.constraint(x[np.asarray(dims)]) for axis, dims in zip(self.axes, AXIS_DIMS)))
 
+    def joint_system(self) -> LinearSystem:
+        """Returns the whole plant as one 4-D LinearSystem with the two inputs u = [u_x, u_y] (for a
+        joint value function and the 2-input filter, beside the per-axis decomposition)."""
+        n = 2 * self.axes[0].state_dim
+        A, E, B = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, len(self.axes)))
+        lower, upper, d_lower, d_upper = (np.zeros(n) for _ in range(4))
+        for i, (axis, dims) in enumerate(zip(self.axes, AXIS_DIMS)):
+            block = np.ix_(dims, dims)
+            A[block], E[block], B[list(dims), i] = axis.A, axis.E, axis.B[:, 0]
+            lower[list(dims)], upper[list(dims)] = axis.safe_box.lower, axis.safe_box.upper
+            d_lower[list(dims)], d_upper[list(dims)] = axis.disturbance.lower, axis.disturbance.upper
+        return LinearSystem(
+            sampling_time=self.sampling_time,
+            control_lower=np.array([axis.control_lower for axis in self.axes], dtype=float),
+            control_upper=np.array([axis.control_upper for axis in self.axes], dtype=float),
+            disturbance=Box(d_lower, d_upper), A=A, B=B, E=E, offset=np.zeros(n), safe_box=Box(lower, upper))
+
     def sample_disturbance(self, key: jax.Array, shape: tuple[int, ...] = ()) -> jax.Array:
         """Returns d drawn uniformly from D, shape shape + (4,)."""
         keys = jax.random.split(key, 2)
