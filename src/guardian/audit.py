@@ -178,10 +178,13 @@ def _assumption_2_penalty(assumptions: AssumptionMaps | None):
         return lambda box: jnp.float32(0.0)
     grid = assumptions.value_fn.grid
     spacing = jnp.asarray(grid.spacing, jnp.float32)
-    direction = np.asarray(assumptions.direction)
-    outside = ~np.asarray(assumptions.one_step, bool)
-    mixed, up, down = (_box_maximum(grid, (outside & (direction == k)).astype(np.float32)) for k in (MIXED, 1, -1))
-    return lambda box: (mixed(box) + jnp.minimum(up(box), down(box))) * (1.0 + jnp.sum(box.width / spacing))
+    direction = np.asarray(assumptions.direction)  # grid shape + (m,): one safe direction per input
+    outside = ~np.asarray(assumptions.one_step, bool)[..., None]
+    mixed = _box_maximum(grid, np.any(outside & (direction == MIXED), axis=-1).astype(np.float32))
+    sides = [tuple(_box_maximum(grid, (outside & (direction == k))[..., i].astype(np.float32)) for k in (1, -1))
+             for i in range(direction.shape[-1])]
+    return lambda box: (mixed(box) + sum(jnp.minimum(up(box), down(box)) for up, down in sides)) \
+        * (1.0 + jnp.sum(box.width / spacing))
 
 
 def _smooth_decision(safety_filter, state_set: Box, u_nominal, penalty):
@@ -197,7 +200,7 @@ def _smooth_decision(safety_filter, state_set: Box, u_nominal, penalty):
     controls = control_lattice(system, safety_filter.num_controls)
     phis = safety_filter.phis(hull, controls)
     logits = jnp.where(jnp.isfinite(phis), phis, -1e3 * scale) / (SOFTMAX_TEMPERATURE * scale)
-    u_star = jnp.dot(jax.nn.softmax(logits), controls)
+    u_star = jnp.reshape(jnp.dot(jax.nn.softmax(logits), controls), jnp.shape(u_nominal))
     return jnp.where(intervene, u_star, u_nominal), jnp.where(intervene, penalty(hull), 0.0)
 
 
