@@ -180,3 +180,23 @@ def test_one_input_gives_the_same_decision_as_a_scalar_or_a_length_one_vector(ce
         assert decision.applied_control.shape == jnp.shape(control)
         for field in ("applied_control", "phi_nominal", "phi_applied", "intervened", "fault"):
             np.testing.assert_array_equal(np.ravel(getattr(decision, field)), np.ravel(getattr(reference, field)))
+
+
+def test_assumption_maps_give_one_safe_direction_per_input(linear):
+    """Near the wall x_1 = 1, ∇V ≈ (-1, 0) and ∇Vᵀ B = -Ts (1, 0.5): both inputs must decrease; near
+    x_2 = 1, ∇Vᵀ B = Ts (0.5, -1). A box spanning both x_1 walls has no single direction for u_1."""
+    from guardian.reach.assumptions import assumption_maps
+
+    system, safety_filter, _ = linear
+    maps = assumption_maps(system, safety_filter.value_fn, num_controls=3)
+    grid = safety_filter.value_fn.grid
+    assert maps.direction.shape == grid.shape + (2,)
+    node = lambda x: tuple(int(np.argmin(np.abs(np.asarray(grid.coordinates(i)) - x[i]))) for i in range(2))
+    np.testing.assert_array_equal(np.asarray(maps.direction[node((0.9, 0.0))]), [-1, -1])
+    np.testing.assert_array_equal(np.asarray(maps.direction[node((0.0, 0.9))]), [1, -1])
+    assert bool(maps.assumption_2(Box(jnp.array([0.85, -0.1]), jnp.array([0.95, 0.1]))))
+    assert not bool(maps.assumption_2(Box(jnp.array([-0.95, -0.1]), jnp.array([0.95, 0.1]))))
+    # the filter records the check at an intervention
+    checked = dataclasses.replace(safety_filter, assumptions=maps)
+    decision = jax.jit(checked.step)(Box(jnp.array([0.9, -0.05]), jnp.array([0.95, 0.05])), jnp.array([1.0, 1.0]))
+    assert bool(decision.intervened) and int(decision.assumption_2) == 1
