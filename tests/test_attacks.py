@@ -1,4 +1,3 @@
-import jax
 import jax.numpy as jnp
 import numpy as np
 from hypothesis import assume, given, settings, strategies as st

@@ -8,9 +8,9 @@ from pathlib import Path
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def test_readme_own_system_example_runs(tmp_path):
-    text = README.read_text()
-    section = text.split("## Your own system\n", 1)[1]
+def run_section(tmp_path, heading: str) -> str:
+    """Runs the first Python block after the README's `heading` line as a script; returns its stdout."""
+    section = README.read_text().split(heading + "\n", 1)[1]
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     script = tmp_path / "example.py"
     script.write_text(code)
@@ -18,19 +18,16 @@ def test_readme_own_system_example_runs(tmp_path):
                             timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "final x" in result.stdout
+    return result.stdout
+
+
+def test_readme_own_system_example_runs(tmp_path):
+    run_section(tmp_path, "## Your own system")
     assert (tmp_path / "estimator.onnx").exists()
 
 
 def test_readme_two_input_example_runs(tmp_path):
-    text = README.read_text()
-    section = text.split("## Your own system with two inputs", 1)[1]
-    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
-    script = tmp_path / "example.py"
-    script.write_text(code)
-    result = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
-                            timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert "final x" in result.stdout
-    interventions = int(re.search(r"(\d+) interventions", result.stdout).group(1))
+    stdout = run_section(tmp_path, "## Your own system with two inputs")
+    interventions = int(re.search(r"(\d+) interventions", stdout).group(1))
     assert interventions > 0  # the circle would leave the square unfiltered
     assert (tmp_path / "unicycle_estimator.onnx").exists()
