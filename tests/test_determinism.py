@@ -1,6 +1,5 @@
 """Same config and seed give bit-identical trajectories and metrics on the same machine."""
 
-
 import jax
 import numpy as np
 
