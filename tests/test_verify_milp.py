@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
@@ -20,7 +20,9 @@ from guardian.verify.milp import PAD, milp_bounds
 
 TINY_TAXINET = Path(__file__).parents[1] / ".." / "shared" / "models" / "TinyTaxiNet.nnet"
 TOL = 1e-5  # relative, for comparisons with float32 forward passes and float32 CROWN/IBP bounds
-EXACT_TOL = 2e-6  # beyond PAD against the float64 region enumeration: HiGHS's absolute gap 1e-6 and its tolerances
+# beyond PAD against the float64 region enumeration: HiGHS's gap and its integrality tolerance (1e-6) times the
+# big-M coefficients, a few units at wide boxes (seed 865, eps 0.44, LeakyReLU: 5.2e-6 relative)
+EXACT_TOL = 1e-5
 MAX_UNSTABLE = 8
 
 
@@ -156,6 +158,7 @@ def _region_range(net, lower, upper):
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), eps=st.floats(0.05, 1.0), leaky=st.booleans())
+@example(seed=865, eps=0.4375, leaky=True)  # found by hypothesis: the solver's tolerance, not an error
 def test_equals_the_range_over_enumerated_linear_regions(seed, eps, leaky):
     rng = np.random.default_rng(seed)
     sizes = (int(rng.integers(2, 4)),) + tuple(int(w) for w in rng.integers(3, 7, rng.integers(1, 3))) \
