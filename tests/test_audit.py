@@ -82,7 +82,9 @@ def test_a_ray_campaign_needs_its_problem_as_plain_values(problems):
         audit.AuditSpec("nope")
 
 
-@pytest.mark.parametrize("bug", audit.PLANTED_BUGS)
+# one planted bug in the default run, the others with -m slow (each is a 15-20 s campaign)
+@pytest.mark.parametrize("bug", [audit.PLANTED_BUGS[0]] + [pytest.param(b, marks=pytest.mark.slow)
+                                                         for b in audit.PLANTED_BUGS[1:]])
 def test_a_planted_bug_makes_the_same_campaign_report_guarantee_failures(bug):
     """The audit can fire: each deliberately unsound GUARDIAN (X̄ halved, D dropped from the
     enclosure, V shifted up) fails the guarantee on the campaign the sound filter passes with 0."""

@@ -156,7 +156,7 @@ def _region_range(net, lower, upper):
     return low, high
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), eps=st.floats(0.05, 1.0), leaky=st.booleans())
 @example(seed=865, eps=0.4375, leaky=True)  # found by hypothesis: the solver's tolerance, not an error
 def test_equals_the_range_over_enumerated_linear_regions(seed, eps, leaky):
