@@ -18,9 +18,9 @@ from guardian.verify.affine_chain import backward, lower_network, objective_rows
 TOL = 1e-5  # float32 rounding, relative to 1 + |output|
 
 
-@partial(jax.jit, static_argnames=("method", "rounds", "batch"))
-def _bounds(net, lower, upper, method, rounds=8, batch=8):
-    budget = {"rounds": rounds, "batch": batch} if method == "bab" else {}
+@partial(jax.jit, static_argnames=("method", "rounds", "batch", "branching"))
+def _bounds(net, lower, upper, method, rounds=8, batch=8, branching=1):
+    budget = {"rounds": rounds, "batch": batch, "branching": branching} if method == "bab" else {}
     return output_bounds(net, Box.tree_unflatten(None, (lower, upper)), method, **budget)
 
 
@@ -109,6 +109,34 @@ def test_every_method_contains_the_sampled_outputs():
     widths = {method: float(np.sum(np.asarray(box.width))) for method, box in boxes.items()}
     assert widths["milp"] <= widths["bab"] + 1e-4 <= widths["alpha-crown"] + 2e-4 <= widths["crown"] + 3e-4
     assert widths["crown"] <= widths["ibp"] + 1e-4
+
+
+@pytest.mark.parametrize("sizes, activation, branching", [(*STRUCTURES[0], 3), (*STRUCTURES[1], 2), (*STRUCTURES[2], 2)])
+@settings(max_examples=3, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(radius=st.floats(0.01, 1.5), seed=st.integers(0, 2**16))
+def test_bab_splitting_several_neurons_at_once_is_sound_and_inside_crown(sizes, activation, branching, radius, seed):
+    key = jax.random.PRNGKey(seed)
+    net = _mlp(key, sizes, activation)
+    center = jax.random.normal(jax.random.fold_in(key, 1), (sizes[0],))
+    lower, upper = center - radius, center + radius
+    outputs = np.asarray(_outputs(net, lower, upper, key))
+    scale = np.abs(outputs).max()
+    box = _bounds(net, lower, upper, "bab", rounds=3, batch=2, branching=branching)
+    assert _inside(Box(outputs.min(0), outputs.max(0)), box, scale)
+    assert _inside(box, _bounds(net, lower, upper, "crown"), scale)
+
+
+@pytest.mark.slow
+@settings(max_examples=4, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(radius=st.floats(0.05, 1.0), seed=st.integers(0, 2**16))
+def test_bab_splitting_two_neurons_at_once_converges_to_the_milp_range(radius, seed):
+    key = jax.random.PRNGKey(seed)
+    net = _mlp(key, [3, 8, 8, 2], "relu")
+    center = jax.random.normal(jax.random.fold_in(key, 1), (3,))
+    lower, upper = center - radius, center + radius
+    exact = output_bounds(net, Box(lower, upper), "milp")
+    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=64, batch=16, branching=2), exact)
+    assert close, gaps
 
 
 def test_more_budget_never_loosens_bab():

@@ -46,7 +46,7 @@ from guardian.verify.affine_chain import (RELU_TYPES, AffineChain, backward, ini
 from guardian.verify.alpha_crown import DECAY, LEARNING_RATE, optimize_slopes
 from guardian.verify.ibp import interval_step
 
-ROUNDS, BATCH, ITERATIONS, ROOT_ITERATIONS = 8, 8, 10, 20
+ROUNDS, BATCH, ITERATIONS, ROOT_ITERATIONS, BRANCHING = 8, 8, 10, 20, 1
 INPUT_SPLIT_DIMENSIONS = 8  # up to this many inputs, a stalled ReLU split is followed by an input split
 
 
@@ -62,17 +62,23 @@ def _flat(chain: AffineChain, pieces) -> jax.Array:
     return jnp.concatenate([jnp.zeros_like(lo) if p is None else p[0] for p, lo in zip(pieces, chain.pre_lower)])
 
 
-def subdomain_bounds(chain: AffineChain, splits: list) -> tuple[list, list, jax.Array]:
+def _intersect(a, b) -> tuple[jax.Array, jax.Array]:
+    """Returns the intersection of the intervals a = (lower, upper) and b, elementwise."""
+    return jnp.maximum(a[0], b[0]), jnp.minimum(a[1], b[1])
+
+
+def subdomain_bounds(chain: AffineChain, splits: list, recompute: bool = True) -> tuple[list, list, jax.Array]:
     """Returns (lower, upper, empty): the bounds of each z_k (n_k,) on the subdomain of the chain's input
-    box with split signs `splits`, intersected with the chain's, and whether they prove it empty."""
+    box with split signs `splits`, intersected with the chain's, and whether they prove it empty; without
+    `recompute`, the chain's bounds with the splits applied."""
     lows, highs, empty = [], [], jnp.asarray(False)
     for k, (lower, upper) in enumerate(zip(chain.pre_lower, chain.pre_upper)):
-        if k == 0:
-            first = interval_step(Dense(chain.weights[0], chain.biases[0]), chain.input_lower, chain.input_upper)
-        else:
+        if recompute and k == 0:
+            lower, upper = _intersect((lower, upper), interval_step(Dense(chain.weights[0], chain.biases[0]),
+                                                                    chain.input_lower, chain.input_upper))
+        elif recompute:
             bound = backward(chain, objective_rows(lower.shape[0]), lows, highs, depth=k + 1).bound
-            first = (bound[:lower.shape[0]], -bound[lower.shape[0]:])
-        lower, upper = jnp.maximum(lower, first[0]), jnp.minimum(upper, first[1])
+            lower, upper = _intersect((lower, upper), (bound[:lower.shape[0]], -bound[lower.shape[0]:]))
         lower = jnp.where(splits[k] > 0, jnp.maximum(lower, 0.0), lower)
         upper = jnp.where(splits[k] < 0, jnp.minimum(upper, 0.0), upper)
         empty = empty | jnp.any(lower > upper)
@@ -81,9 +87,18 @@ def subdomain_bounds(chain: AffineChain, splits: list) -> tuple[list, list, jax.
     return lows, highs, empty
 
 
-def _branch(chain: AffineChain, lows, highs, splits, result, root_width) -> tuple[jax.Array, jax.Array]:
-    """Returns (neuron, coordinate): the unsplit unstable neuron with the largest intercept score (-1 if
-    none), and N + the input coordinate with the largest (|input coefficient| + their mean) × width / root width."""
+def _top(scores, count: int, offset: int = 0, positive: bool = True) -> jax.Array:
+    """Returns offset + the indices of the `count` largest `scores` (n,), -1 past the positive ones (if
+    `positive`) or past n: (count,)."""
+    values, indices = jax.lax.top_k(scores, min(count, scores.shape[0]))
+    indices = jnp.where((values > 0) | (not positive), offset + indices, -1)
+    return jnp.concatenate([indices, jnp.full((count - indices.shape[0],), -1, indices.dtype)])
+
+
+def _branch(chain: AffineChain, lows, highs, splits, result, root_width, branching: int):
+    """Returns (neurons, coordinates), each (branching,): the unsplit unstable neurons with the largest intercept
+    scores, and N + the input coordinates with the largest (|input coefficient| + their mean) × width / root
+    width; -1 where there are fewer candidates (neurons: fewer unstable; coordinates: fewer inputs)."""
     scores = []
     for activation, lower, upper, split, coeffs in zip(chain.activations, lows, highs, splits, result.coefficients):
         unstable = (lower < 0) & (upper > 0) & (split == 0) & isinstance(activation, RELU_TYPES)
@@ -92,55 +107,69 @@ def _branch(chain: AffineChain, lows, highs, splits, result, root_width) -> tupl
     scores = jnp.concatenate(scores)
     coefficients = jnp.abs(result.input_coefficients[0])
     input_scores = (coefficients + jnp.mean(coefficients)) * (chain.input_upper - chain.input_lower) / root_width
-    return jnp.where(jnp.max(scores) > 0, jnp.argmax(scores), -1), scores.shape[0] + jnp.argmax(input_scores)
+    return _top(scores, branching), _top(input_scores, branching, scores.shape[0], positive=False)
 
 
 def bound_subdomain(chain: AffineChain, objective, lower, upper, splits_flat, slopes_flat, betas_flat,
-                    iterations: int, learning_rate):
-    """Returns (bound, slopes (N,), betas (N,), neuron, coordinate, value found) for one objective (m,) on the
+                    iterations: int, learning_rate, branching: int = 1):
+    """Returns (bound, slopes (N,), betas (N,), neurons, coordinates, value found) for one objective (m,) on the
     subdomain of the input box [lower, upper] (n,) with split signs `splits_flat` (N,); bound +inf if it
-    is empty; neuron and coordinate are the `_branch` choices."""
+    is empty; neurons and coordinates (branching,) are the `_branch` choices."""
     root_width = jnp.maximum(chain.input_upper - chain.input_lower, 1e-30)
     chain = dataclasses.replace(chain, input_lower=lower, input_upper=upper)
     splits = _split_layers(chain, splits_flat)
-    lows, highs, empty = subdomain_bounds(chain, splits)
+    lows, highs, empty = subdomain_bounds(chain, splits, recompute=lower.shape[0] <= INPUT_SPLIT_DIMENSIONS)
     slopes = tuple(None if not isinstance(act, RELU_TYPES) else s[None]
                    for act, s in zip(chain.activations, _split_layers(chain, slopes_flat)))
     betas = tuple(b[None] for b in _split_layers(chain, betas_flat))
     result, slopes, betas = optimize_slopes(chain, objective[None], lows, highs, slopes, iterations, learning_rate,
                                             splits, betas)
     return (jnp.where(empty, jnp.inf, result.bound[0]), _flat(chain, slopes), _flat(chain, betas),
-            *_branch(chain, lows, highs, splits, result, root_width), objective @ chain(result.minimizer[0]))
+            *_branch(chain, lows, highs, splits, result, root_width, branching),
+            objective @ chain(result.minimizer[0]))
+
+
+def sign_patterns(branching: int) -> jax.Array:
+    """Returns every sign pattern of `branching` splits, (2**branching, branching) in {-1, +1}, all +1 first."""
+    codes = jnp.arange(2 ** branching)[:, None] >> jnp.arange(branching)[None]
+    return 1.0 - 2.0 * (codes & 1).astype(jnp.float32)
 
 
 def _children(pool, chosen, num_neurons: int):
-    """Returns the two children of each chosen subdomain: (lower, upper, splits, slopes, betas, rates), each (2B, ...)."""
-    branch = pool["branch"][chosen]
-    at_neuron = jax.nn.one_hot(branch, num_neurons, dtype=jnp.float32)  # zero for an input split
-    dimension = jax.nn.one_hot(branch - num_neurons, pool["lower"].shape[1], dtype=bool)
+    """Returns the 2**b children of each chosen subdomain split on its b branching choices, pattern-major:
+    (lower, upper, splits, slopes, betas, rates, valid), each (2**b B, ...); valid is False for the copies
+    that a choice of -1 (no candidate) would duplicate."""
+    branch = pool["branch"][chosen]  # (B, b)
+    patterns = sign_patterns(branch.shape[1])  # (P, b)
+    at_neuron = jax.nn.one_hot(branch, num_neurons, dtype=jnp.float32)  # (B, b, N), zero for an input split
+    dimension = jax.nn.one_hot(branch - num_neurons, pool["lower"].shape[1], dtype=jnp.float32)  # (B, b, n)
     lower, upper = pool["lower"][chosen], pool["upper"][chosen]
     middle = 0.5 * (lower + upper)
-    splits = pool["splits"][chosen]
+    upper_half = jnp.einsum("pj,bjn->pbn", (patterns < 0).astype(jnp.float32), dimension) > 0
+    lower_half = jnp.einsum("pj,bjn->pbn", (patterns > 0).astype(jnp.float32), dimension) > 0
+    splits = pool["splits"][chosen][None] + jnp.einsum("pj,bjn->pbn", patterns, at_neuron)
+    valid = jnp.all((branch[None] >= 0) | (patterns[:, None] > 0), axis=-1)  # (P, B)
     decayed = DECAY * pool["rate"][chosen]
-    rate = jnp.where((branch < num_neurons) | (decayed < DECAY ** 2.5), 1.0, decayed)
-    return (jnp.concatenate([lower, jnp.where(dimension, middle, lower)]),
-            jnp.concatenate([jnp.where(dimension, middle, upper), upper]),
-            jnp.concatenate([splits + at_neuron, splits - at_neuron]),
-            jnp.tile(pool["slopes"][chosen], (2, 1)),
-            jnp.tile(pool["betas"][chosen] * (1.0 - at_neuron), (2, 1)),
-            jnp.tile(rate, 2))
+    rate = jnp.where((branch[:, 0] < num_neurons) | (decayed < DECAY ** 2.5), 1.0, decayed)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])
+    count = patterns.shape[0]
+    return (flat(jnp.where(upper_half, middle[None], lower[None])), flat(jnp.where(lower_half, middle[None], upper[None])),
+            flat(splits), jnp.tile(pool["slopes"][chosen], (count, 1)),
+            jnp.tile(pool["betas"][chosen] * (1.0 - jnp.sum(at_neuron, axis=1)), (count, 1)),
+            jnp.tile(rate, count), valid.reshape(-1))
 
 
 def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int, iterations: int,
-                         root_iterations: int, learning_rate: float) -> tuple[jax.Array, jax.Array]:
+                         root_iterations: int, learning_rate: float, branching: int = 1) -> tuple[jax.Array, jax.Array]:
     """Returns (lower bound, best value found) of min over the box of objective (m,) · output."""
     num = sum(lo.shape[0] for lo in chain.pre_lower)
-    size = 1 + max(rounds, 1) * batch  # top_k needs at least `batch` slots
+    fresh = batch * (2 ** branching - 1)  # new slots per round
+    size = 1 + max(rounds * fresh, batch)  # top_k needs at least `batch` slots
     zeros = jnp.zeros((num,), jnp.float32)
     root = bound_subdomain(chain, objective, chain.input_lower, chain.input_upper, zeros,
-                           _flat(chain, initial_slopes(chain, 1)), zeros, root_iterations, learning_rate)
+                           _flat(chain, initial_slopes(chain, 1)), zeros, root_iterations, learning_rate, branching)
     fields = ("bound", "slopes", "betas", "branch", "coordinate", "found")
-    root = root[:3] + (jnp.where(root[3] < 0, root[4], root[3]),) + root[4:]
+    root = root[:3] + (jnp.where(root[3][0] < 0, root[4], root[3]),) + root[4:]
     pool = {
         "lower": jnp.tile(chain.input_lower, (size, 1)), "upper": jnp.tile(chain.input_upper, (size, 1)),
         "splits": jnp.zeros((size, num), jnp.float32), "rate": jnp.ones((size,), jnp.float32),
@@ -148,32 +177,38 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
                           ).at[0].set(value) for name, value in zip(fields, root)},
     }
     bound_children = jax.vmap(lambda lo, hi, s, a, b, rate: bound_subdomain(chain, objective, lo, hi, s, a, b,
-                                                                             iterations, learning_rate * rate))
+                                                                             iterations, learning_rate * rate, branching))
 
-    def one_round(r, state):
-        pool, best = state
+    def searching(state):
+        r, pool, best = state
+        return (r < rounds) & jnp.any(pool["bound"] < best)
+
+    def one_round(state):
+        r, pool, best = state
         open_bounds = jnp.where(pool["bound"] < best, pool["bound"], jnp.inf)
         _, chosen = jax.lax.top_k(-open_bounds, batch)
-        keep = jnp.tile(jnp.isfinite(open_bounds[chosen]), 2)
-        lower, upper, splits, slopes, betas, rates = _children(pool, chosen, num)
+        lower, upper, splits, slopes, betas, rates, valid = _children(pool, chosen, num)
+        count = valid.shape[0] // batch
+        keep = jnp.tile(jnp.isfinite(open_bounds[chosen]), count) & valid
         results = dict(zip(fields, bound_children(lower, upper, splits, slopes, betas, rates)))
-        inherited = jnp.tile(pool["bound"][chosen], 2)
+        inherited = jnp.tile(pool["bound"][chosen], count)
         stalled = results["bound"] <= inherited  # the split did not help: its multipliers are not found yet
-        by_input = (results["branch"] < 0) | (stalled & (lower.shape[1] <= INPUT_SPLIT_DIMENSIONS))
-        results["branch"] = jnp.where(by_input, results["coordinate"], results["branch"])
+        by_input = (results["branch"][:, 0] < 0) | (stalled & (lower.shape[1] <= INPUT_SPLIT_DIMENSIONS))
+        results["branch"] = jnp.where(by_input[:, None], results["coordinate"], results["branch"])
         results["bound"] = jnp.maximum(results["bound"], inherited)
         best = jnp.minimum(best, jnp.min(jnp.where(keep, results["found"], jnp.inf)))
-        slots = jnp.where(keep, jnp.concatenate([chosen, 1 + r * batch + jnp.arange(batch)]), size)  # size: dropped
+        slots = jnp.where(keep, jnp.concatenate([chosen, 1 + r * fresh + jnp.arange(fresh)]), size)  # size: dropped
         new = {"lower": lower, "upper": upper, "splits": splits, "rate": rates, **results}
-        return {name: pool[name].at[slots].set(new[name], mode="drop") for name in pool}, best
+        return r + 1, {name: pool[name].at[slots].set(new[name], mode="drop") for name in pool}, best
 
-    pool, best = jax.lax.fori_loop(0, rounds, one_round, (pool, root[-1]))
+    _, pool, best = jax.lax.while_loop(searching, one_round, (0, pool, root[-1]))
     open_bounds = jnp.where(pool["bound"] < best, pool["bound"], jnp.inf)
     return jnp.minimum(jnp.min(open_bounds), best), best
 
 
 def bab_bounds(net, box: Box, rounds: int = ROUNDS, batch: int = BATCH, iterations: int = ITERATIONS,
-               root_iterations: int = ROOT_ITERATIONS, learning_rate: float = LEARNING_RATE) -> Box:
+               root_iterations: int = ROOT_ITERATIONS, learning_rate: float = LEARNING_RATE,
+               branching: int = BRANCHING) -> Box:
     """Returns the branch-and-bound box of the flattened outputs (m,) over the flattened input box (n,), within CROWN's.
 
     Budget: `rounds` rounds of `batch` subdomains per objective, each bounded with `iterations`
@@ -182,5 +217,5 @@ def bab_bounds(net, box: Box, rounds: int = ROUNDS, batch: int = BATCH, iteratio
     chain = lower_network(net, box)
     size = chain.crown.lower.shape[0]
     lower, _ = jax.vmap(lambda c: minimum_by_branching(chain, c, rounds, batch, iterations, root_iterations,
-                                                       learning_rate))(objective_rows(size))
+                                                       learning_rate, branching))(objective_rows(size))
     return rows_to_box(lower, size).intersect(chain.crown)
