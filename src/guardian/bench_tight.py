@@ -23,7 +23,7 @@ from guardian.verify import output_bounds
 
 EPS = 0.021
 METHOD_BUDGETS = {"ibp": {}, "crown": {}, "alpha-crown": {}, "bab 4x8": {"rounds": 4, "batch": 8},
-                  "bab 16x16": {"rounds": 16, "batch": 16}}
+                  "bab 8x4": {"rounds": 8, "batch": 4}, "bab 16x16": {"rounds": 16, "batch": 16}}
 OUTPUTS = ("cross_track", "heading")
 
 

@@ -99,8 +99,8 @@ class TaxinetConfig:
     recursive_state_set: bool = True  # X̄_t ∩ f(X̄_{t-1}, u, D) (guardian.sim); False: the paper's X̄_t alone
     bound_method: str = "crown"  # verification method of X̄ on every step (guardian.verify.JITTABLE_METHODS)
     refine_method: str | None = None  # tighter method for the steps that would intervene ("alpha-crown", "bab")
-    refine_rounds: int = 4  # "bab" budget per output bound: rounds × batch subdomains
-    refine_batch: int = 8
+    refine_rounds: int = 8  # "bab" budget per output bound: rounds × batch subdomains (docs/performance.md)
+    refine_batch: int = 4
     seed: int = 0
 
     def value_function_config(self) -> dict:
