@@ -4,16 +4,21 @@ Each of the 2m objectives (every output's minimum and maximum) runs its own sear
 subdomain is a sub-box of the input box with some unstable ReLU-type neurons fixed: active
 (z >= 0, s = +1) or inactive (z <= 0, s = -1). It is bounded by α-β-CROWN (`affine_chain.backward`
 with the split neurons linear and the Lagrangian term -β s z, α and β >= 0 optimized by projected
-Adam, warm-started from the parent), after its intermediate bounds are recomputed under the splits
-(interval arithmetic for the first layer, CROWN after) and intersected with the root's; an empty
-intersection proves the subdomain empty (bound +inf).
+Adam, warm-started from the parent). Its intermediate bounds are the root's with the split signs
+applied; with at most INPUT_SPLIT_DIMENSIONS inputs (where input splits shrink the boxes) they are
+first recomputed on the subdomain's box under the splits (interval arithmetic for the first layer,
+CROWN after) and intersected with the root's. Above that, subdomains keep the root's box until no
+unstable neuron is left, and the recomputation (a third of a round's time on TinyTaxiNet-sized
+networks, 128 inputs) tightened the render estimator's median width by under 1 % at a fixed
+number of rounds: the β terms of the bound carry the splits. An empty interval proves the subdomain empty (bound +inf).
 
-Each round takes the `batch` subdomains with the lowest bounds and splits each in two:
-- on the unsplit unstable neuron with the largest |coefficient| · u(-l)/(u - l) (the height of its
+Each round takes the `batch` subdomains with the lowest bounds and splits each on `branching`
+choices at once into 2**branching children (fewer where fewer candidates are left):
+- on the unsplit unstable neurons with the largest |coefficient| · u(-l)/(u - l) (the height of the
   triangle relaxation, weighted as in BaBSR's intercept score), while one is left and the split that
   made the subdomain raised its bound;
 - else (every neuron stable or split: the network is affine on the subdomain, whose exact minimum
-  is the LP that the β multipliers solve) on the input coordinate with the largest (|coefficient| +
+  is the LP that the β multipliers solve) on the input coordinates with the largest (|coefficient| +
   the coefficients' mean) × width / the root box's width, at its midpoint: smaller boxes prove more
   split patterns empty and stabilize neurons, and on a box where the network is affine the bound is
   exact. With at most INPUT_SPLIT_DIMENSIONS inputs, a subdomain whose ReLU split did not raise its
@@ -21,12 +26,19 @@ Each round takes the `batch` subdomains with the lowest bounds and splits each i
   gain little). Children of input splits are optimized with step sizes cycling through 1, DECAY and
   DECAY² times the first (coarse steps move the multipliers far, fine ones settle them), since their
   problem is mostly their parent's.
-Both children are bounded in one vmapped call; a child keeps its parent's bound where that is
+All children are bounded in one vmapped call; a child keeps its parent's bound where that is
 higher (it holds on every part of the parent). Every subdomain whose bound is not below the best
 output value found so far (the objective at the minimizer of each subdomain's linear bound, a
 point of the box) is dropped. The bound returned is min(open subdomains' bounds, best value
-found): sound after any number of rounds, the exact minimum once they meet. The budget is
-`rounds` × `batch` (static), so results are deterministic; jit-able and vmappable.
+found): sound after any number of rounds, the exact minimum once they meet. The search stops after
+`rounds` rounds, or earlier once no subdomain is open (the bound then equals the best value found;
+further rounds would change nothing). The budget is `rounds` × `batch` × 2**branching subdomains
+(static), so results are deterministic; jit-able and vmappable (under vmap the search runs until
+every lane has stopped).
+
+The search on the runway networks is limited by depth, not width (docs/performance.md): the
+render estimator's widths at 4 rounds are the same with 8 or 32 subdomains per round, and improve
+with more rounds; a round's time grows with the subdomains it bounds.
 
 Neurons of other activations (sigmoid, tanh, clip) keep CROWN's relaxation and are never split;
 input splitting still converges for them as the boxes shrink, only slower.
@@ -211,8 +223,9 @@ def bab_bounds(net, box: Box, rounds: int = ROUNDS, batch: int = BATCH, iteratio
                branching: int = BRANCHING) -> Box:
     """Returns the branch-and-bound box of the flattened outputs (m,) over the flattened input box (n,), within CROWN's.
 
-    Budget: `rounds` rounds of `batch` subdomains per objective, each bounded with `iterations`
-    α-β steps (the root with `root_iterations`); 2m (1 + 2 rounds batch) subdomain bounds in all.
+    Budget: at most `rounds` rounds of `batch` subdomains per objective, each split on `branching`
+    neurons (or input coordinates) at once and its children bounded with `iterations` α-β steps (the
+    root with `root_iterations`); at most 2m (1 + 2**branching rounds batch) subdomain bounds in all.
     """
     chain = lower_network(net, box)
     size = chain.crown.lower.shape[0]
