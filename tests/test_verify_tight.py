@@ -111,7 +111,9 @@ def test_every_method_contains_the_sampled_outputs():
     assert widths["crown"] <= widths["ibp"] + 1e-4
 
 
-@pytest.mark.parametrize("sizes, activation, branching", [(*STRUCTURES[0], 3), (*STRUCTURES[1], 2), (*STRUCTURES[2], 2)])
+# one structure in the default run, the other two with -m slow (each compiles its own search)
+@pytest.mark.parametrize("sizes, activation, branching", [(*STRUCTURES[0], 3)] + [
+    pytest.param(*STRUCTURES[k], 2, marks=pytest.mark.slow) for k in (1, 2)])
 @settings(max_examples=3, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(radius=st.floats(0.01, 1.5), seed=st.integers(0, 2**16))
 def test_bab_splitting_several_neurons_at_once_is_sound_and_inside_crown(sizes, activation, branching, radius, seed):
