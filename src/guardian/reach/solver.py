@@ -66,6 +66,20 @@ def successor_boxes(system: ControlAffineSystem, state_boxes: Box, controls: jax
     return jax.vmap(per_box)(state_boxes.lower, state_boxes.upper)
 
 
+def fitting_window(grid: Grid, values: jax.Array, boxes: Box) -> int:
+    """Returns the smallest window (cells per dimension) that every box (leaves (..., n)) fits in
+    `ValueFunction.min_over_small_box`, so that its minimum is exact: the widest box's extent in
+    cells, raised until the method itself reports that every box fits (float rounding at nodes)."""
+    cells_spanned = np.ceil(np.max(np.asarray(boxes.width).reshape(-1, grid.ndim), axis=0) / grid.spacing)
+    window = int(max(1, cells_spanned.max()))
+    flat = Box.tree_unflatten(None, tuple(a.reshape(-1, grid.ndim) for a in (boxes.lower, boxes.upper)))
+    fits = jax.jit(lambda v, b, w: jax.vmap(lambda x: ValueFunction(grid, v).min_over_small_box(x, w)[1])(b),
+                   static_argnums=2)
+    while not bool(jnp.all(fits(values, flat, window))):
+        window += 1
+    return window
+
+
 def solve_discrete(
     system: ControlAffineSystem,
     grid: Grid,
@@ -90,10 +104,8 @@ def solve_discrete(
     off_grid = jnp.min(constraint)
     boxes = successor_boxes(system, Box.tree_unflatten(None, (nodes, nodes)), controls)
     boxes = Box.tree_unflatten(None, (boxes.lower - margin, boxes.upper + margin))
-    # Every successor box fits a window of this many nodes, so the window minimum is exact.
-    nodes_spanned = np.ceil(np.max(np.asarray(boxes.width), axis=(0, 1)) / grid.spacing) + 1
-    window = int(max(2, nodes_spanned.max()))
     terminal = constraint.reshape(grid.shape)
+    window = fitting_window(grid, terminal, boxes)
 
     # The successor boxes and c are arguments, not closure constants: XLA would constant-fold them.
     def backup(values, boxes, constraint):
