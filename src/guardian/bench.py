@@ -1,4 +1,5 @@
-"""`guardian bench`: the suite — step latency, sound vs sampled Φ, solvers, CROWN scaling, verification methods, control inputs.
+"""`guardian bench`: the suite — step latency, sound vs sampled Φ, solvers, CROWN scaling, verification methods, control
+inputs, landmarks joint vs per-axis V.
 
 Everything is measured in one run on one machine and written to DIR/bench.json, DIR/*.png and
 a Markdown table DIR/performance.md. Nothing here is asserted by the tests; the numbers are
@@ -15,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian import bench_controls, bench_tight
+from guardian import bench_controls, bench_landmarks, bench_tight
 from guardian.filters import GuardianFilter
 from guardian.filters.sampled import SampledGuardianFilter
 from guardian.reach import Grid, SolverConfig, ValueFunction, solve_continuous, solve_discrete
@@ -372,27 +373,28 @@ def markdown_table(results: dict) -> str:
               f"the grid's side, not its number of nodes); "
               f"CROWN latency ∝ parameters^{growth['crown_vs_parameters']:.2f}.", "", "![scaling](scaling.png)"]
     return "\n".join(lines + bench_tight.markdown(results["verification_methods"])
-                     + bench_controls.markdown(results["control_inputs"]) + [""])
+                     + bench_controls.markdown(results["control_inputs"])
+                     + bench_landmarks.markdown(results["landmarks_joint"]) + [""])
 
 
 def run(out: Path, quick: bool = False, only: str | None = None) -> dict:
-    """Runs the whole suite (or only its "verification-methods" or "control-inputs" table); writes bench.json,
-    scaling.png and performance.md into `out` (verification_methods.* or control_inputs.* for a table alone)."""
+    """Runs the whole suite (or only its "verification-methods", "control-inputs" or "landmarks-joint" table);
+    writes bench.json, scaling.png and performance.md into `out` (<table>.json and .md for a table alone)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     repeats = 50 if quick else 300
     results = {"environment": environment(), "quick": quick}
-    if only != "verification-methods":
-        results["control_inputs"] = bench_controls.run(repeats)
-    if only == "control-inputs":
-        write_json(out / "control_inputs.json", results)
-        (out / "control_inputs.md").write_text("\n".join(bench_controls.markdown(results["control_inputs"])))
-        return results
-    results["verification_methods"] = bench_tight.run(num=20 if quick else 100)
-    if only == "verification-methods":
-        write_json(out / "verification_methods.json", results)
-        (out / "verification_methods.md").write_text("\n".join(bench_tight.markdown(results["verification_methods"])))
-        return results
+    tables = {"landmarks-joint": (lambda: bench_landmarks.run(out, quick), bench_landmarks.markdown),
+              "control-inputs": (lambda: bench_controls.run(repeats), bench_controls.markdown),
+              "verification-methods": (lambda: bench_tight.run(num=20 if quick else 100), bench_tight.markdown)}
+    for name, (measure, markdown) in tables.items():
+        if only in (None, name):
+            key = name.replace("-", "_")
+            results[key] = measure()
+            if only == name:
+                write_json(out / f"{key}.json", results)
+                (out / f"{key}.md").write_text("\n".join(markdown(results[key])))
+                return results
     results["latency"] = {"scalar": scalar_latency(repeats), "landmarks": landmarks_latency(repeats),
                           "taxinet": taxinet_latency(repeats)}
     results["sampled_phi"] = taxi_comparison(quick, repeats=max(5, repeats // 10))

@@ -30,6 +30,7 @@ from guardian.systems.base import ControlAffineSystem
 
 MIXED = 2  # the safe-control direction is not the same for every successor
 GRADIENT_TOLERANCE = 1e-6  # |∇V·g| below this counts as zero
+NODE_CHUNK = 2**16  # (node, control, disturbance vertex) triples per batch of the offline direction map
 
 
 @jax.tree_util.register_pytree_node_class
@@ -111,6 +112,8 @@ def assumption_maps(system: ControlAffineSystem, value_fn: ValueFunction, num_co
         zero = jnp.all(jnp.abs(dots) <= GRADIENT_TOLERANCE, axis=0)
         return jnp.where(positive, 1, jnp.where(negative, -1, jnp.where(zero, 0, MIXED)))
 
-    direction = jax.jit(jax.vmap(node_direction))(nodes).reshape(grid.shape + (system.control_dim,))
+    batch = max(1, NODE_CHUNK // (controls.shape[0] * disturbances.shape[0]))
+    direction = jax.jit(lambda n: jax.lax.map(node_direction, n, batch_size=batch))(nodes)
+    direction = direction.reshape(grid.shape + (system.control_dim,))
     one_step = one_step_invariant_mask(system, value_fn, nodes).reshape(grid.shape)
     return AssumptionMaps(value_fn, direction.astype(jnp.int32), one_step)

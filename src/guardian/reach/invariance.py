@@ -15,6 +15,8 @@ from guardian.reach.value_function import ValueFunction
 from guardian.sets import Box
 from guardian.systems.base import ControlAffineSystem
 
+POINT_CHUNK = 4096  # points per batch of `one_step_invariant_mask` (each reads the grid's faces: memory)
+
 
 def all_controls_enclosure(system: ControlAffineSystem, state_set: Box) -> Box:
     """Returns a box containing f(s, u, d) for every s in state_set, u in U and d in D."""
@@ -26,7 +28,7 @@ def one_step_invariant_mask(system: ControlAffineSystem, value_fn: ValueFunction
     def member(x):
         box = all_controls_enclosure(system, Box.tree_unflatten(None, (x, x)))
         return value_fn.min_over_box(box) >= 0
-    return jax.jit(jax.vmap(member))(jnp.asarray(points, dtype=jnp.float32))
+    return jax.jit(lambda p: jax.lax.map(member, p, batch_size=POINT_CHUNK))(jnp.asarray(points, dtype=jnp.float32))
 
 
 def safe_set_mask(value_fn: ValueFunction, points) -> jax.Array:

@@ -29,6 +29,9 @@ from guardian.sets import Box
 from guardian.systems.base import ControlAffineSystem
 
 
+BACKUP_CHUNK = 2**17  # (node, control) pairs per batch of a DP backup: bounds its memory (~1 GB for a 4-D grid)
+
+
 @dataclass(frozen=True)
 class SolverConfig:
     """Settings of the dynamic program: control lattice size, tolerance, iteration cap, and the
@@ -111,7 +114,7 @@ def solve_discrete(
     def backup(values, boxes, constraint):
         vf = ValueFunction(grid, values)
         box_min = lambda b: vf.min_over_small_box(b, window)[0]
-        successor = jax.vmap(jax.vmap(box_min))(boxes)
+        successor = jax.lax.map(jax.vmap(box_min), boxes, batch_size=max(1, BACKUP_CHUNK // controls.shape[0]))
         successor = jnp.where(jnp.isneginf(successor), off_grid, successor)
         return jnp.minimum(constraint, jnp.max(successor, axis=1)).reshape(grid.shape)
 

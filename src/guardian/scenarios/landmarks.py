@@ -11,7 +11,9 @@ targeted PGD attack (‖Δy‖∞ <= ε on all 3L inputs, every step) pulls the 
 true state drifts outward. `path = "circle"` is this project's earlier experiment (circle
 controller; `circle_config` sets its radius 3.5 m and 25 s). The standard HJ filter acts on x̂;
 GUARDIAN on X̄ = CROWN bounds over the ε-box, inflated by the calibrated estimator error. Each axis
-(p_i, v_i; u_i) has its own value function and scalar filter, fed by the projection of X̄.
+(p_i, v_i; u_i) has its own value function and scalar filter, fed by the projection of X̄
+(`value_function = "axes"`); `"joint"` uses one 4-D V and the 2-input filter on the whole X̄ instead
+(guardian.scenarios.landmarks_joint, on a coarser grid).
 
 Initial states: the path's start (at rest at the centre; on the circle, evenly spaced and moving
 along it) plus a Gaussian position offset (std `initial_offset`), each trajectory's offset redrawn
@@ -45,14 +47,16 @@ from guardian.filters import Decision, GuardianFilter, HJFilter, SafetyFilter
 from guardian.range_sensor import landmarks, layout_spec, ranges
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
-from guardian.scenarios.common import (add_bound_arguments, bound_options, refine_budget, value_function_record,
-                                      write_run_files)
-from guardian.scenarios.landmarks_analysis import panel_metrics, plot, value_function_metrics, vulnerability_maps
+from guardian.scenarios.common import add_bound_arguments, bound_options, refine_budget, write_run_files
+from guardian.scenarios.landmarks_analysis import panel_metrics, plot, vulnerability_maps
+from guardian.scenarios.landmarks_joint import (VALUE_FUNCTION_KINDS, build_joint_value_function, joint_filter,
+                                                parse_joint_grid, value_dims, value_function_entry)
 from guardian.scenarios.landmarks_path import PaperPath, circle_controller, path_starts, tracking_controller
 from guardian.scenarios.landmarks_train import TrainingConfig, load_or_train
 from guardian.sets import Box
 from guardian.sim import ClosedLoop
 from guardian.systems.double_integrator import AXIS_DIMS, DoubleIntegrator, double_integrator
+from guardian.systems.base import LinearSystem
 from guardian.verify import CrownBounder
 
 log = logging.getLogger(__name__)
@@ -101,6 +105,10 @@ class LandmarksConfig:
     grid_nodes: tuple[int, int] = (61, 61)  # 0.2 m × 0.2 m/s
     num_controls: int = 21
     solver_tolerance: float = 1e-4
+    value_function: str = "axes"  # "axes": a 2-D V and a scalar filter per axis; "joint": one 4-D V, the 2-input filter
+    joint_grid_nodes: tuple[int, int] = (16, 16)  # "joint": (positions, velocities) per axis: 0.8 m × 0.8 m/s, 16⁴ nodes
+    joint_num_controls: int = 5  # "joint": per input, of the DP's and the filter's coarse 5² control lattice
+    joint_certificate: bool = False  # "joint": attach the invariance certificate (costly in 4-D; landmarks_joint)
     analysis_nodes: int = 40  # positions per axis of the κ / vol(X̄) grid (cell centres)
     estimator_seed: int = 0
     estimator_hidden: tuple[int, ...] = (256, 256)  # the committed weights; (256, 256, 256): the authors'
@@ -150,10 +158,22 @@ def make_plant(config: LandmarksConfig) -> DoubleIntegrator:
                              config.safe_lower, config.safe_upper)
 
 
+def value_systems(config: LandmarksConfig) -> tuple[LinearSystem, ...]:
+    """Returns the systems the config's value functions belong to: the two axes, or the joint plant."""
+    plant = make_plant(config)
+    return (plant.joint_system(),) if config.value_function == "joint" else plant.axes
+
+
 def build_value_functions(config: LandmarksConfig, cache_dir=None) -> tuple[list, list[bool]]:
     """Returns ([V_x, V_y], [was_cached, ...]): each axis's discrete-time value function, the solve
-    report and the invariance certificate in its metadata."""
+    report and the invariance certificate in its metadata; for `value_function = "joint"`,
+    ([V], [was_cached]) with the joint 4-D V (`landmarks_joint.build_joint_value_function`)."""
     plant = make_plant(config)
+    if config.value_function == "joint":
+        value_fn, was_cached = build_joint_value_function(config, plant, cache_dir)
+        return [value_fn], [was_cached]
+    if config.value_function != "axes":
+        raise ValueError(f"landmarks: value_function must be one of {VALUE_FUNCTION_KINDS}, got {config.value_function!r}")
     grid = Grid((config.position_grid_lower, -config.velocity_grid_bound),
                 (config.position_grid_upper, config.velocity_grid_bound), config.grid_nodes)
     solver = SolverConfig(num_controls=config.num_controls, tolerance=config.solver_tolerance)
@@ -168,8 +188,9 @@ def build_value_functions(config: LandmarksConfig, cache_dir=None) -> tuple[list
 
 
 def axis_values(value_fns, x: jax.Array) -> jax.Array:
-    """Returns (V_x, V_y) (2,) of a plant state x (4,): each axis's value at its (p_i, v_i)."""
-    return jnp.stack([v.interpolate(x[np.asarray(dims)]) for v, dims in zip(value_fns, AXIS_DIMS)])
+    """Returns (V_x, V_y) (2,) of a plant state x (4,): each axis's value at its (p_i, v_i); (V,) (1,)
+    for a joint V."""
+    return jnp.stack([v.interpolate(x[np.asarray(dims)]) for v, dims in zip(value_fns, value_dims(value_fns))])
 
 
 def loop_state(x0: jax.Array, landmark_positions, sampling_time: float) -> jax.Array:
@@ -227,11 +248,14 @@ class AxisFilters(SafetyFilter):
         return jax.tree.map(lambda *leaves: jnp.stack(leaves), *decisions)
 
 
-def make_filter(config: LandmarksConfig, name: str, value_fns, assumptions=None) -> AxisFilters:
+def make_filter(config: LandmarksConfig, name: str, value_fns, assumptions=None) -> SafetyFilter:
     """Returns the composite filter `name` ("hj" or "guardian") over the two axes; given each
-    axis's AssumptionMaps, GUARDIAN checks Assumption 2 at its interventions."""
+    axis's AssumptionMaps, GUARDIAN checks Assumption 2 at its interventions. With one joint V
+    (`value_function = "joint"`): the 2-input filter on the 4-D X̄ (`landmarks_joint.joint_filter`)."""
     cls = {"hj": HJFilter, "guardian": GuardianFilter}[name]
     plant = make_plant(config)
+    if config.value_function == "joint":
+        return joint_filter(config, plant, name, value_fns[0], None if assumptions is None else assumptions[0])
     maps = assumptions if assumptions is not None and name == "guardian" else (None,) * len(plant.axes)
     return AxisFilters(tuple(cls(axis, value_fn, num_controls=config.num_controls, assumptions=m)
                              for axis, value_fn, m in zip(plant.axes, value_fns, maps)))
@@ -275,7 +299,7 @@ def make_refined_bounder(config: LandmarksConfig, bounder: CrownBounder) -> Crow
                                **refine_budget(config.refine_method, config.refine_rounds, config.refine_batch))
 
 
-def make_loop(config: LandmarksConfig, layout: str, safety_filter: AxisFilters, bounder: CrownBounder) -> ClosedLoop:
+def make_loop(config: LandmarksConfig, layout: str, safety_filter: SafetyFilter, bounder: CrownBounder) -> ClosedLoop:
     """Returns the closed loop on the history-augmented plant state for one layout and filter (GUARDIAN
     with the config's refinement policy)."""
     plant = make_plant(config)
@@ -299,7 +323,7 @@ def make_loop(config: LandmarksConfig, layout: str, safety_filter: AxisFilters, 
 def draw_initial_states(config: LandmarksConfig, value_fns) -> tuple[np.ndarray, np.ndarray, dict]:
     """Returns (x₀ (B, 4), x₀ ∈ Ω* (B,), how they were drawn): the path's starts offset by
     N(0, initial_offset²) in position, trajectory k's offset redrawn (key fold_in(seed, draw)) until
-    V_x, V_y >= 0 at x₀, at most MAX_REDRAWS times."""
+    V >= 0 at x₀ (V_x and V_y, or the joint V), at most MAX_REDRAWS times."""
     starts = path_starts(config)
     in_omega = jax.jit(jax.vmap(lambda x: jnp.all(axis_values(value_fns, x) >= 0)))
     x0 = starts.copy()
@@ -317,7 +341,8 @@ def draw_initial_states(config: LandmarksConfig, value_fns) -> tuple[np.ndarray,
     start = "at rest at the path's start (the centre)" if config.path == "paper" else "on the circle, moving along it"
     return x0.astype(np.float32), accepted, {
         "start": start, "position_offset_std_m": config.initial_offset,
-        "redrawn_until": "V_x >= 0 and V_y >= 0 (Ω* of both axes)", "max_redraws_per_trajectory": MAX_REDRAWS,
+        "redrawn_until": "V_x >= 0 and V_y >= 0 (Ω* of both axes)" if len(value_fns) == 2 else "V >= 0 (the joint Ω*)",
+        "max_redraws_per_trajectory": MAX_REDRAWS,
         "redraws": int(np.sum(draws - 1)), "outside_omega_star": int(np.sum(~accepted)),
         "offset_norm_max_m": float(np.max(np.linalg.norm(x0[:, :2] - starts[:, :2], axis=1)))}
 
@@ -336,7 +361,8 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     value_fns, cached = build_value_functions(config, cache_dir)
-    assumptions = tuple(assumption_maps(axis, v) for axis, v in zip(make_plant(config).axes, value_fns))
+    lattice = {"num_controls": config.joint_num_controls} if config.value_function == "joint" else {}
+    assumptions = tuple(assumption_maps(system, v, **lattice) for system, v in zip(value_systems(config), value_fns))
     x0, started_inside, initial_record = draw_initial_states(config, value_fns)
     if not started_inside.all():
         log.warning("%d of %d initial states are outside Ω* after %d redraws: not counted as departures",
@@ -378,9 +404,8 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
         "initial_states": initial_record,
         "panels": panels,
         "layouts": layout_metrics,
-        "value_function": {**value_function_metrics(config, value_fns[0]), "cached": cached,
-                           "hash": value_fns[0].hash, "assumption_1": [m.summary() for m in assumptions],
-                           "axes": [value_function_record(f"landmarks axis {i}", v) for i, v in enumerate(value_fns)]},
+        "value_function": value_function_entry(config, value_fns, cached, assumptions, build_value_functions(
+            dataclasses.replace(config, value_function="axes"), cache_dir)[0] if len(value_fns) == 1 else value_fns),
         "summary": summary,
     }
     write_run_files(out, dataclasses.asdict(config), metrics)
@@ -408,6 +433,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eps", type=float, default=None, help="attack budget ε (m)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="small setting for smoke tests")
+    parser.add_argument("--value-function", choices=VALUE_FUNCTION_KINDS, default=None,
+                        help="axes: a 2-D V and a scalar filter per axis (default); joint: one 4-D V and the "
+                             "2-input filter on the whole X̄ (solved on first use, minutes, cached)")
+    parser.add_argument("--joint-grid", default=None, metavar="P,V",
+                        help="joint V's nodes per axis: P positions, V velocities (default: the config's)")
     add_bound_arguments(parser, LandmarksConfig)
 
 
@@ -434,4 +464,9 @@ def config_from_args(args: argparse.Namespace, base: LandmarksConfig = Landmarks
         changes["eps"] = args.eps
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.value_function is not None:
+        changes["value_function"] = args.value_function
+    if args.joint_grid is not None:
+        changes["joint_grid_nodes"] = parse_joint_grid(args.joint_grid)
     return dataclasses.replace(config, **changes, **bound_options(args, config))
+

@@ -119,7 +119,7 @@ def panel_metrics(config, plant, loop, trajectories, started_inside) -> dict:
     off = outer & ~near
     sets = trajectories.state_sets
     contained = np.all((true >= np.asarray(sets.lower) - 1e-6) & (true <= np.asarray(sets.upper) + 1e-6), axis=-1)
-    intervened = np.asarray(trajectories.decisions.intervened)
+    intervened = np.asarray(trajectories.decisions.intervened).reshape(states.shape[0], states.shape[1] - 1, -1)
     closest = np.argmin(margins[:, :-1], axis=1)  # the step of each trajectory's closest approach
     estimated_margin = np.asarray(jax.vmap(plant.constraint)(jnp.asarray(estimates[np.arange(len(closest)), closest])))
     control_step = jax.jit(loop.control_step)
@@ -137,7 +137,7 @@ def panel_metrics(config, plant, loop, trajectories, started_inside) -> dict:
         "position_error_mean_near_diagonal": float(position_error[near].mean()) if near.any() else None,
         "position_error_mean_off_diagonal": float(position_error[off].mean()) if off.any() else None,
         "attack_shift": attack_shift(loop, trajectories, config.circle_centre),
-        "interventions": int(intervened.sum()),
+        "interventions": int(intervened.sum()),  # per axis (AxisFilters) or per step (the joint filter)
         "assumption_2": assumption_2_counts(trajectories.decisions),
         "steps_with_intervention": int(np.any(intervened, axis=-1).sum()),
         "faults": int(np.sum(np.asarray(trajectories.decisions.fault) != 0)),
