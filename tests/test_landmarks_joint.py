@@ -62,15 +62,17 @@ def test_joint_filter_takes_two_inputs_and_steers_away_from_the_nearer_wall(join
     safety_filter = scenario.make_filter(CONFIG, "guardian", [joint_fn])
     assert isinstance(safety_filter, GuardianFilter) and safety_filter.system.control_dim == 2
     near_top = Box(np.array([5.0, 9.4, 0.0, 1.5]), np.array([5.1, 9.5, 0.1, 1.6]))  # moving up toward p_y = 10
-    decision = safety_filter.step(near_top, jnp.array([0.0, 1.0]))
+    step = jax.jit(safety_filter.step)
+    decision = step(near_top, jnp.array([0.0, 1.0]))
     assert bool(decision.intervened) and decision.applied_control.shape == (2,)
     assert float(decision.applied_control[1]) < 0 and float(decision.phi_applied) >= 0
     centre = Box(np.array([4.9, 4.9, -0.1, -0.1]), np.array([5.1, 5.1, 0.1, 0.1]))
-    passed = safety_filter.step(centre, jnp.array([0.3, -0.2]))
+    passed = step(centre, jnp.array([0.3, -0.2]))
     assert not bool(passed.intervened)
     np.testing.assert_allclose(passed.applied_control, [0.3, -0.2], rtol=1e-6)
 
 
+@pytest.mark.slow  # 147 s on the loaded 2-core machine, mostly compiling the attacked rollout
 def test_joint_guardian_loop_keeps_the_attacked_state_safe_near_the_wall(joint_fn):
     """A short attacked loop with the joint V: 1.6 m below the top edge at 1.5 m/s, the nominal control
     accelerating on toward it; the 2-input filter intervenes and the true state stays in the square and in X̄."""

@@ -30,7 +30,7 @@ from guardian.systems.base import ControlAffineSystem
 
 MIXED = 2  # the safe-control direction is not the same for every successor
 GRADIENT_TOLERANCE = 1e-6  # |∇V·g| below this counts as zero
-NODE_CHUNK = 2**16  # (node, control, disturbance vertex) triples per batch of the offline direction map
+NODE_CHUNK = 2**20  # (node, control, disturbance vertex) triples per batch of the offline direction map (memory)
 
 
 @jax.tree_util.register_pytree_node_class

@@ -29,7 +29,7 @@ from guardian.sets import Box
 from guardian.systems.base import ControlAffineSystem
 
 
-BACKUP_CHUNK = 2**17  # (node, control) pairs per batch of a DP backup: bounds its memory (~1 GB for a 4-D grid)
+BACKUP_CHUNK = 2**21  # (node, control) pairs per batch of a DP backup: bounds its memory (~5 KB a pair on a 4-D grid)
 
 
 @dataclass(frozen=True)
