@@ -106,7 +106,7 @@ class LandmarksConfig:
     num_controls: int = 21
     solver_tolerance: float = 1e-4
     value_function: str = "axes"  # "axes": a 2-D V and a scalar filter per axis; "joint": one 4-D V, the 2-input filter
-    joint_grid_nodes: tuple[int, int] = (16, 16)  # "joint": (positions, velocities) per axis: 0.8 m × 0.8 m/s, 16⁴ nodes
+    joint_grid_nodes: tuple[int, int] = (17, 17)  # "joint": (positions, velocities) per axis: 0.75 m × 0.75 m/s, 17⁴ nodes
     joint_num_controls: int = 5  # "joint": per input, of the DP's and the filter's coarse 5² control lattice
     joint_certificate: bool = False  # "joint": attach the invariance certificate (costly in 4-D; landmarks_joint)
     analysis_nodes: int = 40  # positions per axis of the κ / vol(X̄) grid (cell centres)

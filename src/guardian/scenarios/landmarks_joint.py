@@ -21,7 +21,7 @@ stopping tolerance (`relation_to_axes` measures it; tests check it on a small gr
 The invariance certificate (`with_certificate`) of a 4-D V costs a box minimum over every successor
 of every cell meeting {V >= 0} for each of joint_num_controls² controls, each reading the box's eight
 3-D faces, then up to three rounds of bisection into 16 parts: `joint_certificate` attaches it (off
-by default: on the default grid that is tens of minutes on two cores; measured in docs/landmarks.md).
+by default: on 9⁴ nodes it did not finish in 3 CPU-minutes on two cores; docs/landmarks.md).
 """
 
 from __future__ import annotations
