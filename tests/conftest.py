@@ -1,4 +1,4 @@
-"""Shared test fixtures: a per-session artefact cache, the path to ../shared, a local Ray instance."""
+"""Shared test fixtures: a per-run artefact cache, the path to ../shared, a local Ray instance."""
 
 import os
 from pathlib import Path
@@ -16,9 +16,14 @@ SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
 
 @pytest.fixture(scope="session", autouse=True)
 def isolated_cache(tmp_path_factory):
-    """Points GUARDIAN_CACHE_DIR at a fresh directory for the whole session."""
+    """Points GUARDIAN_CACHE_DIR at a fresh directory for the whole run, one for all xdist workers
+    (their temporary directories share a parent per run; the cache's writes are atomic, so a worker
+    loads what another built, or builds it too)."""
+    root = tmp_path_factory.getbasetemp()
+    shared = (root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root) / "guardian-cache"
+    shared.mkdir(exist_ok=True)
     mp = pytest.MonkeyPatch()
-    mp.setenv("GUARDIAN_CACHE_DIR", str(tmp_path_factory.mktemp("guardian-cache")))
+    mp.setenv("GUARDIAN_CACHE_DIR", str(shared))
     yield
     mp.undo()
 

@@ -222,6 +222,7 @@ def test_run_audit_writes_the_report_and_refuses_unknown_scenarios(tmp_path, mon
         audit.main(["scalar", "--out", str(tmp_path), "--executor", "dask"])
 
 
+@pytest.mark.slow  # a planted bug fires in the default run's campaign test; the CLI path in test_run_audit
 def test_guardian_audit_plants_a_bug_on_request_and_fails(tmp_path, monkeypatch):
     monkeypatch.setitem(audit.FAMILIES, "scalar", (small_scalar_family, 20, 50))
     assert audit.main(["scalar", "--trials", "50", "--out", str(tmp_path), "--planted-bug", "value_shifted_up"]) == 1

@@ -80,6 +80,7 @@ def _worst_successor_value(value_fn, state_set, u):
     return jnp.min(jax.vmap(value_fn.interpolate)(successors.reshape(-1, 1)))
 
 
+@pytest.mark.slow  # the policy itself is the default run's first test here
 def test_runtime_and_loop_use_the_same_policy(setup):
     crown, _, safety_filter, _ = setup
     tight = crown.with_method("alpha-crown")  # the same plumbing whatever the method; a cheap compile

@@ -176,6 +176,7 @@ def test_custom_layouts_parse_and_reject_bad_input():
             landmarks(bad)
 
 
+@pytest.mark.slow  # trains an estimator (the committed ones load in the default run)
 def test_a_custom_layout_estimator_is_trained_once_and_cached(tmp_path):
     layout = "0,0;10,0;10,10;0,10;5,5"
     config = TrainingConfig(layout=layout, num_train_trajectories=4, num_calibration_trajectories=2,

@@ -5,7 +5,7 @@ import pytest
 from guardian.cli import main
 
 
-@pytest.mark.parametrize("eps,bounds", [(0.1, "exact"), (0.2, "crown")])
+@pytest.mark.parametrize("eps,bounds", [pytest.param(0.1, "exact", marks=pytest.mark.slow), (0.2, "crown")])
 def test_guardian_run_scalar(tmp_path, eps, bounds):
     assert main(["--quiet", "run", "scalar", "--eps", str(eps), "--bounds", bounds, "--out", str(tmp_path)]) == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())

@@ -51,6 +51,7 @@ def test_comparison_run_writes_metrics_claims_and_figure(tmp_path):
     assert metrics["summary"]["0.1"]["claims_reproduced"]["guardian_safe"]
 
 
+@pytest.mark.slow  # the comparison run stays in the default run
 def test_sweep_reports_per_method_thresholds(tmp_path):
     config = ScalarCBFConfig(duration=3.0, switch_time=1.5, grid_nodes=241, rcbfqp_gamma_points=6,
                              rcbfqp_samples=7, sweep_eps="0.1:0.3:0.1")

@@ -46,7 +46,9 @@ def rollout(kind, eps):
     return _ROLLOUTS[kind, eps]
 
 
-@pytest.mark.parametrize("kind", ["bias_up", "bias_down", "uniform", "pgd"])
+# the constant bias and PGD in the default run, the mirrored bias and uniform noise with -m slow
+@pytest.mark.parametrize("kind", ["bias_up", pytest.param("bias_down", marks=pytest.mark.slow),
+                                  pytest.param("uniform", marks=pytest.mark.slow), "pgd"])
 @settings(max_examples=8, deadline=None)
 @given(x0=st.lists(st.floats(-1.0, 0.999), min_size=8, max_size=8),
        seed=st.integers(0, 2**31 - 1), eps=st.sampled_from([0.05, 0.2]))

@@ -82,7 +82,7 @@ def test_bab_converges_to_the_milp_range_on_small_relu_networks(radius, seed):
     assert close, gaps
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_bab_converges_to_the_milp_range_on_a_taxinet_shaped_network(seed):
     net = _taxinet_shaped(seed)
     x = jax.random.uniform(jax.random.PRNGKey(100 + seed), (128,))

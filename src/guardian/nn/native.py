@@ -10,12 +10,14 @@ the training config.
 
 from __future__ import annotations
 
+import io
 import json
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from guardian.files import write_atomic
 from guardian.nn.network import Network, as_numpy_config, from_numpy_config
 
 FORMAT, VERSION = "guardian-network", 1
@@ -42,10 +44,9 @@ def save(net: Network, path: str | Path, metadata: dict | None = None) -> Path:
     if not net.is_chain:
         header["inputs"] = [list(sources) for sources in net.inputs]
     text = json.dumps(header, default=_to_json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as file:
-        np.savez(file, __header__=np.frombuffer(text.encode("utf-8"), dtype=np.uint8), **arrays)
-    return path
+    buffer = io.BytesIO()
+    np.savez(buffer, __header__=np.frombuffer(text.encode("utf-8"), dtype=np.uint8), **arrays)
+    return write_atomic(path, buffer.getvalue())
 
 
 def load_native(path: str | Path) -> tuple[Network, dict]:

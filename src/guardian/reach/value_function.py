@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian.files import write_atomic
 from guardian.reach.grid import Grid
 from guardian.sets import Box
 
@@ -253,9 +254,7 @@ class ValueFunction:
 
     # ----- persistence --------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
-        """Writes values, grid, config and hash to `path` (.npz); returns the path."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Writes values, grid, config and hash to `path` (.npz, atomically); returns the path."""
         header = {
             "format": "guardian.ValueFunction",
             "format_version": FORMAT_VERSION,
@@ -266,8 +265,7 @@ class ValueFunction:
         }
         buffer = io.BytesIO()
         np.savez(buffer, values=np.asarray(self.values, dtype=np.float32), header=json.dumps(header))
-        path.write_bytes(buffer.getvalue())
-        return path
+        return write_atomic(path, buffer.getvalue())
 
     @classmethod
     def load(cls, path: str | Path, expected_config: dict | None = None) -> "ValueFunction":

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import time
 from typing import Callable
@@ -30,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian import cache, nn
+from guardian.files import write_atomic
 from guardian.error_model import ErrorBands, calibrate_bands
 from guardian.nn.calibrate import ErrorCalibration, calibrate_error
 from guardian.progress import progress
@@ -67,8 +69,9 @@ def _chunk(net: nn.Network, camera: CameraConfig, seed: int, index: int, estimat
     observations = observe_batch(jnp.asarray(states), jax.random.split(k_noise, CHUNK), camera)
     estimates = np.asarray(jax.jit(lambda y: nn.forward(net, y))(observations))
     rows = np.concatenate([targets_of(states), estimates], axis=1).astype(np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.save(path, rows)
+    buffer = io.BytesIO()
+    np.save(buffer, rows)
+    write_atomic(path, buffer.getvalue())
     return rows
 
 

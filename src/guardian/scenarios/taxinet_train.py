@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian import cache, nn
+from guardian.files import write_atomic
 from guardian.sensors.runway_camera import CameraConfig, observe_batch
 from guardian.sets import Box
 from guardian.verify import crown_bounds
@@ -85,8 +87,9 @@ def make_dataset(key: jax.Array, num: int, config: TrainingConfig, camera: Camer
     k_state, k_noise = jax.random.split(key)
     states = sample_states(k_state, num, config)
     observations = np.asarray(observe_batch(jnp.asarray(states), jax.random.split(k_noise, num), camera))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, observations=observations, targets=targets_of(states))
+    buffer = io.BytesIO()
+    np.savez(buffer, observations=observations, targets=targets_of(states))
+    write_atomic(path, buffer.getvalue())
     return observations, targets_of(states)
 
 
