@@ -55,6 +55,7 @@ def counts(result: dict) -> dict:
     return {k: v for k, v in result.items() if k not in TIMINGS}
 
 
+@pytest.mark.slow  # campaigns are pure functions of (seed, index); this re-runs one in batches of 80
 def test_a_campaign_does_not_depend_on_its_batch_size(problems, sound_campaign):
     """Every draw of attempt i comes from (seed, i): three batches of 80 (the last one padded) give
     the counts and metrics of one batch of 200."""
@@ -97,6 +98,7 @@ def test_plant_bug_refuses_unknown_bugs(problems):
         audit.plant_bug(problems["guardian"].loop.filter, "typo")
 
 
+@pytest.mark.slow  # the default run's planted-bug campaign shows the audit can fire
 def test_the_adversary_breaks_the_point_estimate_filter(problems):
     result = audit.campaign(problems["hj"], trials=100, horizon=60, seed=3, batch_size=100, adversary=ADVERSARY)
     assert result["violations"] > 0  # the campaign has teeth: the standard HJ filter is unsafe here

@@ -58,6 +58,7 @@ def test_joint_value_is_below_the_min_of_the_axis_values_on_the_product_grid(joi
     assert np.all(np.asarray(joint_fn.values).reshape(-1)[::97] <= direct + 2 * CONFIG.solver_tolerance)
 
 
+@pytest.mark.slow  # two-input filters are tested on the unicycle in the default run
 def test_joint_filter_takes_two_inputs_and_steers_away_from_the_nearer_wall(joint_fn):
     safety_filter = scenario.make_filter(CONFIG, "guardian", [joint_fn])
     assert isinstance(safety_filter, GuardianFilter) and safety_filter.system.control_dim == 2

@@ -126,7 +126,7 @@ def test_grid_validation():
 hull_of = jax.jit(lambda vf, box: vf.safe_hull(box))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=25, deadline=None)  # each random grid compiles anew
 @given(grid_and_box(), st.integers(0, 1000), st.floats(-1.5, 1.5))
 def test_safe_hull_holds_every_state_of_the_box_in_omega(grid_box, seed, offset):
     """Every sampled state of the box with V >= 0 lies in the hull, and the hull lies in the box."""

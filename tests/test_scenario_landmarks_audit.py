@@ -40,6 +40,7 @@ def test_joint_system_steps_and_clips_like_the_plant():
     np.testing.assert_allclose(system.disturbance.upper, 1e-5)
 
 
+@pytest.mark.slow  # the axis filters' own tests stay in the default run
 def test_joint_decision_reduces_the_axis_decisions(value_fns):
     plant = scenario.make_plant(CONFIG)
     maps = tuple(scenario.assumption_maps(axis, v) for axis, v in zip(plant.axes, value_fns))

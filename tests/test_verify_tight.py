@@ -70,15 +70,17 @@ def _close_to(box: Box, exact: Box, relative=1e-4):
     return np.all(gaps <= relative * scale), gaps / scale
 
 
+# one neuron per split in the default run; two at once (`branching`) with -m slow
+@pytest.mark.parametrize("rounds, batch, branching", [(128, 32, 1), pytest.param(64, 16, 2, marks=pytest.mark.slow)])
 @settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(radius=st.floats(0.05, 1.0), seed=st.integers(0, 2**16))
-def test_bab_converges_to_the_milp_range_on_small_relu_networks(radius, seed):
+def test_bab_converges_to_the_milp_range_on_small_relu_networks(rounds, batch, branching, radius, seed):
     key = jax.random.PRNGKey(seed)
     net = _mlp(key, [3, 8, 8, 2], "relu")
     center = jax.random.normal(jax.random.fold_in(key, 1), (3,))
     lower, upper = center - radius, center + radius
     exact = output_bounds(net, Box(lower, upper), "milp")
-    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=128, batch=32), exact)
+    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=rounds, batch=batch, branching=branching), exact)
     assert close, gaps
 
 
@@ -128,19 +130,7 @@ def test_bab_splitting_several_neurons_at_once_is_sound_and_inside_crown(sizes, 
     assert _inside(box, _bounds(net, lower, upper, "crown"), scale)
 
 
-@pytest.mark.slow
-@settings(max_examples=4, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(radius=st.floats(0.05, 1.0), seed=st.integers(0, 2**16))
-def test_bab_splitting_two_neurons_at_once_converges_to_the_milp_range(radius, seed):
-    key = jax.random.PRNGKey(seed)
-    net = _mlp(key, [3, 8, 8, 2], "relu")
-    center = jax.random.normal(jax.random.fold_in(key, 1), (3,))
-    lower, upper = center - radius, center + radius
-    exact = output_bounds(net, Box(lower, upper), "milp")
-    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=64, batch=16, branching=2), exact)
-    assert close, gaps
-
-
+@pytest.mark.slow  # the convergence tests stay in the default run
 def test_more_budget_never_loosens_bab():
     net = _taxinet_shaped(4)
     x = jax.random.uniform(jax.random.PRNGKey(5), (128,))
