@@ -43,7 +43,7 @@ def test_batched_random_disturbances_repeat_per_seed_and_differ_across_seeds():
                               np.asarray(run(x0s, keys(2), 50).disturbances))
 
 
-@pytest.mark.slow  # test_audit's batch-size test re-runs a campaign and asserts the same counts
+@pytest.mark.slow  # a 30 s campaign twice; the scenario and rollout determinism tests stay in the default run
 def test_audit_campaign_is_deterministic():
     problem = audit.scalar_problem(CONFIG)
     adversary = audit.AdversaryConfig(pgd_iterations=3)
