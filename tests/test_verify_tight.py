@@ -18,9 +18,9 @@ from guardian.verify.affine_chain import backward, lower_network, objective_rows
 TOL = 1e-5  # float32 rounding, relative to 1 + |output|
 
 
-@partial(jax.jit, static_argnames=("method", "rounds", "batch", "branching"))
-def _bounds(net, lower, upper, method, rounds=8, batch=8, branching=1):
-    budget = {"rounds": rounds, "batch": batch, "branching": branching} if method == "bab" else {}
+@partial(jax.jit, static_argnames=("method", "rounds", "batch"))
+def _bounds(net, lower, upper, method, rounds=8, batch=8):
+    budget = {"rounds": rounds, "batch": batch} if method == "bab" else {}
     return output_bounds(net, Box.tree_unflatten(None, (lower, upper)), method, **budget)
 
 
@@ -70,17 +70,15 @@ def _close_to(box: Box, exact: Box, relative=1e-4):
     return np.all(gaps <= relative * scale), gaps / scale
 
 
-# one neuron per split in the default run; two at once (`branching`) with -m slow
-@pytest.mark.parametrize("rounds, batch, branching", [(128, 32, 1), pytest.param(64, 16, 2, marks=pytest.mark.slow)])
 @settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(radius=st.floats(0.05, 1.0), seed=st.integers(0, 2**16))
-def test_bab_converges_to_the_milp_range_on_small_relu_networks(rounds, batch, branching, radius, seed):
+def test_bab_converges_to_the_milp_range_on_small_relu_networks(radius, seed):
     key = jax.random.PRNGKey(seed)
     net = _mlp(key, [3, 8, 8, 2], "relu")
     center = jax.random.normal(jax.random.fold_in(key, 1), (3,))
     lower, upper = center - radius, center + radius
     exact = output_bounds(net, Box(lower, upper), "milp")
-    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=rounds, batch=batch, branching=branching), exact)
+    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=128, batch=32), exact)
     assert close, gaps
 
 
@@ -111,23 +109,6 @@ def test_every_method_contains_the_sampled_outputs():
     widths = {method: float(np.sum(np.asarray(box.width))) for method, box in boxes.items()}
     assert widths["milp"] <= widths["bab"] + 1e-4 <= widths["alpha-crown"] + 2e-4 <= widths["crown"] + 3e-4
     assert widths["crown"] <= widths["ibp"] + 1e-4
-
-
-# one structure in the default run, the other two with -m slow (each compiles its own search)
-@pytest.mark.parametrize("sizes, activation, branching", [(*STRUCTURES[0], 3)] + [
-    pytest.param(*STRUCTURES[k], 2, marks=pytest.mark.slow) for k in (1, 2)])
-@settings(max_examples=3, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(radius=st.floats(0.01, 1.5), seed=st.integers(0, 2**16))
-def test_bab_splitting_several_neurons_at_once_is_sound_and_inside_crown(sizes, activation, branching, radius, seed):
-    key = jax.random.PRNGKey(seed)
-    net = _mlp(key, sizes, activation)
-    center = jax.random.normal(jax.random.fold_in(key, 1), (sizes[0],))
-    lower, upper = center - radius, center + radius
-    outputs = np.asarray(_outputs(net, lower, upper, key))
-    scale = np.abs(outputs).max()
-    box = _bounds(net, lower, upper, "bab", rounds=3, batch=2, branching=branching)
-    assert _inside(Box(outputs.min(0), outputs.max(0)), box, scale)
-    assert _inside(box, _bounds(net, lower, upper, "crown"), scale)
 
 
 @pytest.mark.slow  # the convergence tests stay in the default run

@@ -12,13 +12,12 @@ unstable neuron is left, and the recomputation (a third of a round's time on Tin
 networks, 128 inputs) tightened the render estimator's median width by under 1 % at a fixed
 number of rounds: the β terms of the bound carry the splits. An empty interval proves the subdomain empty (bound +inf).
 
-Each round takes the `batch` subdomains with the lowest bounds and splits each on `branching`
-choices at once into 2**branching children (fewer where fewer candidates are left):
-- on the unsplit unstable neurons with the largest |coefficient| · u(-l)/(u - l) (the height of the
+Each round takes the `batch` subdomains with the lowest bounds and splits each in two:
+- on the unsplit unstable neuron with the largest |coefficient| · u(-l)/(u - l) (the height of the
   triangle relaxation, weighted as in BaBSR's intercept score), while one is left and the split that
   made the subdomain raised its bound;
 - else (every neuron stable or split: the network is affine on the subdomain, whose exact minimum
-  is the LP that the β multipliers solve) on the input coordinates with the largest (|coefficient| +
+  is the LP that the β multipliers solve) on the input coordinate with the largest (|coefficient| +
   the coefficients' mean) × width / the root box's width, at its midpoint: smaller boxes prove more
   split patterns empty and stabilize neurons, and on a box where the network is affine the bound is
   exact. With at most INPUT_SPLIT_DIMENSIONS inputs, a subdomain whose ReLU split did not raise its
@@ -26,13 +25,13 @@ choices at once into 2**branching children (fewer where fewer candidates are lef
   gain little). Children of input splits are optimized with step sizes cycling through 1, DECAY and
   DECAY² times the first (coarse steps move the multipliers far, fine ones settle them), since their
   problem is mostly their parent's.
-All children are bounded in one vmapped call; a child keeps its parent's bound where that is
+Both children are bounded in one vmapped call; a child keeps its parent's bound where that is
 higher (it holds on every part of the parent). Every subdomain whose bound is not below the best
 output value found so far (the objective at the minimizer of each subdomain's linear bound, a
 point of the box) is dropped. The bound returned is min(open subdomains' bounds, best value
 found): sound after any number of rounds, the exact minimum once they meet. The search stops after
 `rounds` rounds, or earlier once no subdomain is open (the bound then equals the best value found;
-further rounds would change nothing). The budget is `rounds` × `batch` × 2**branching subdomains
+further rounds would change nothing). The budget is `rounds` × `batch` subdomains
 (static), so results are deterministic; jit-able and vmappable (under vmap the search runs until
 every lane has stopped).
 
@@ -58,7 +57,7 @@ from guardian.verify.affine_chain import (RELU_TYPES, AffineChain, backward, ini
 from guardian.verify.alpha_crown import DECAY, LEARNING_RATE, optimize_slopes
 from guardian.verify.ibp import interval_step
 
-ROUNDS, BATCH, ITERATIONS, ROOT_ITERATIONS, BRANCHING = 8, 8, 10, 20, 1
+ROUNDS, BATCH, ITERATIONS, ROOT_ITERATIONS = 8, 8, 10, 20
 INPUT_SPLIT_DIMENSIONS = 8  # up to this many inputs, a stalled ReLU split is followed by an input split
 
 
@@ -99,18 +98,9 @@ def subdomain_bounds(chain: AffineChain, splits: list, recompute: bool = True) -
     return lows, highs, empty
 
 
-def _top(scores, count: int, offset: int = 0, positive: bool = True) -> jax.Array:
-    """Returns offset + the indices of the `count` largest `scores` (n,), -1 past the positive ones (if
-    `positive`) or past n: (count,)."""
-    values, indices = jax.lax.top_k(scores, min(count, scores.shape[0]))
-    indices = jnp.where((values > 0) | (not positive), offset + indices, -1)
-    return jnp.concatenate([indices, jnp.full((count - indices.shape[0],), -1, indices.dtype)])
-
-
-def _branch(chain: AffineChain, lows, highs, splits, result, root_width, branching: int):
-    """Returns (neurons, coordinates), each (branching,): the unsplit unstable neurons with the largest intercept
-    scores, and N + the input coordinates with the largest (|input coefficient| + their mean) × width / root
-    width; -1 where there are fewer candidates (neurons: fewer unstable; coordinates: fewer inputs)."""
+def _branch(chain: AffineChain, lows, highs, splits, result, root_width) -> tuple[jax.Array, jax.Array]:
+    """Returns (neuron, coordinate): the unsplit unstable neuron with the largest intercept score (-1 if
+    none), and N + the input coordinate with the largest (|input coefficient| + their mean) × width / root width."""
     scores = []
     for activation, lower, upper, split, coeffs in zip(chain.activations, lows, highs, splits, result.coefficients):
         unstable = (lower < 0) & (upper > 0) & (split == 0) & isinstance(activation, RELU_TYPES)
@@ -119,14 +109,14 @@ def _branch(chain: AffineChain, lows, highs, splits, result, root_width, branchi
     scores = jnp.concatenate(scores)
     coefficients = jnp.abs(result.input_coefficients[0])
     input_scores = (coefficients + jnp.mean(coefficients)) * (chain.input_upper - chain.input_lower) / root_width
-    return _top(scores, branching), _top(input_scores, branching, scores.shape[0], positive=False)
+    return jnp.where(jnp.max(scores) > 0, jnp.argmax(scores), -1), scores.shape[0] + jnp.argmax(input_scores)
 
 
 def bound_subdomain(chain: AffineChain, objective, lower, upper, splits_flat, slopes_flat, betas_flat,
-                    iterations: int, learning_rate, branching: int = 1):
-    """Returns (bound, slopes (N,), betas (N,), neurons, coordinates, value found) for one objective (m,) on the
+                    iterations: int, learning_rate):
+    """Returns (bound, slopes (N,), betas (N,), neuron, coordinate, value found) for one objective (m,) on the
     subdomain of the input box [lower, upper] (n,) with split signs `splits_flat` (N,); bound +inf if it
-    is empty; neurons and coordinates (branching,) are the `_branch` choices."""
+    is empty; neuron and coordinate are the `_branch` choices."""
     root_width = jnp.maximum(chain.input_upper - chain.input_lower, 1e-30)
     chain = dataclasses.replace(chain, input_lower=lower, input_upper=upper)
     splits = _split_layers(chain, splits_flat)
@@ -137,51 +127,37 @@ def bound_subdomain(chain: AffineChain, objective, lower, upper, splits_flat, sl
     result, slopes, betas = optimize_slopes(chain, objective[None], lows, highs, slopes, iterations, learning_rate,
                                             splits, betas)
     return (jnp.where(empty, jnp.inf, result.bound[0]), _flat(chain, slopes), _flat(chain, betas),
-            *_branch(chain, lows, highs, splits, result, root_width, branching),
-            objective @ chain(result.minimizer[0]))
-
-
-def sign_patterns(branching: int) -> jax.Array:
-    """Returns every sign pattern of `branching` splits, (2**branching, branching) in {-1, +1}, all +1 first."""
-    codes = jnp.arange(2 ** branching)[:, None] >> jnp.arange(branching)[None]
-    return 1.0 - 2.0 * (codes & 1).astype(jnp.float32)
+            *_branch(chain, lows, highs, splits, result, root_width), objective @ chain(result.minimizer[0]))
 
 
 def _children(pool, chosen, num_neurons: int):
-    """Returns the 2**b children of each chosen subdomain split on its b branching choices, pattern-major:
-    (lower, upper, splits, slopes, betas, rates, valid), each (2**b B, ...); valid is False for the copies
-    that a choice of -1 (no candidate) would duplicate."""
-    branch = pool["branch"][chosen]  # (B, b)
-    patterns = sign_patterns(branch.shape[1])  # (P, b)
-    at_neuron = jax.nn.one_hot(branch, num_neurons, dtype=jnp.float32)  # (B, b, N), zero for an input split
-    dimension = jax.nn.one_hot(branch - num_neurons, pool["lower"].shape[1], dtype=jnp.float32)  # (B, b, n)
+    """Returns the two children of each chosen subdomain: (lower, upper, splits, slopes, betas, rates), each (2B, ...)."""
+    branch = pool["branch"][chosen]
+    at_neuron = jax.nn.one_hot(branch, num_neurons, dtype=jnp.float32)  # zero for an input split
+    dimension = jax.nn.one_hot(branch - num_neurons, pool["lower"].shape[1], dtype=bool)
     lower, upper = pool["lower"][chosen], pool["upper"][chosen]
     middle = 0.5 * (lower + upper)
-    upper_half = jnp.einsum("pj,bjn->pbn", (patterns < 0).astype(jnp.float32), dimension) > 0
-    lower_half = jnp.einsum("pj,bjn->pbn", (patterns > 0).astype(jnp.float32), dimension) > 0
-    splits = pool["splits"][chosen][None] + jnp.einsum("pj,bjn->pbn", patterns, at_neuron)
-    valid = jnp.all((branch[None] >= 0) | (patterns[:, None] > 0), axis=-1)  # (P, B)
+    splits = pool["splits"][chosen]
     decayed = DECAY * pool["rate"][chosen]
-    rate = jnp.where((branch[:, 0] < num_neurons) | (decayed < DECAY ** 2.5), 1.0, decayed)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    count = patterns.shape[0]
-    return (flat(jnp.where(upper_half, middle[None], lower[None])), flat(jnp.where(lower_half, middle[None], upper[None])),
-            flat(splits), jnp.tile(pool["slopes"][chosen], (count, 1)),
-            jnp.tile(pool["betas"][chosen] * (1.0 - jnp.sum(at_neuron, axis=1)), (count, 1)),
-            jnp.tile(rate, count), valid.reshape(-1))
+    rate = jnp.where((branch < num_neurons) | (decayed < DECAY ** 2.5), 1.0, decayed)
+    return (jnp.concatenate([lower, jnp.where(dimension, middle, lower)]),
+            jnp.concatenate([jnp.where(dimension, middle, upper), upper]),
+            jnp.concatenate([splits + at_neuron, splits - at_neuron]),
+            jnp.tile(pool["slopes"][chosen], (2, 1)),
+            jnp.tile(pool["betas"][chosen] * (1.0 - at_neuron), (2, 1)),
+            jnp.tile(rate, 2))
 
 
 def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int, iterations: int,
-                         root_iterations: int, learning_rate: float, branching: int = 1) -> tuple[jax.Array, jax.Array]:
+                         root_iterations: int, learning_rate: float) -> tuple[jax.Array, jax.Array]:
     """Returns (lower bound, best value found) of min over the box of objective (m,) · output."""
     num = sum(lo.shape[0] for lo in chain.pre_lower)
-    fresh = batch * (2 ** branching - 1)  # new slots per round
-    size = 1 + max(rounds * fresh, batch)  # top_k needs at least `batch` slots
+    size = 1 + max(rounds, 1) * batch  # top_k needs at least `batch` slots
     zeros = jnp.zeros((num,), jnp.float32)
     root = bound_subdomain(chain, objective, chain.input_lower, chain.input_upper, zeros,
-                           _flat(chain, initial_slopes(chain, 1)), zeros, root_iterations, learning_rate, branching)
+                           _flat(chain, initial_slopes(chain, 1)), zeros, root_iterations, learning_rate)
     fields = ("bound", "slopes", "betas", "branch", "coordinate", "found")
-    root = root[:3] + (jnp.where(root[3][0] < 0, root[4], root[3]),) + root[4:]
+    root = root[:3] + (jnp.where(root[3] < 0, root[4], root[3]),) + root[4:]
     pool = {
         "lower": jnp.tile(chain.input_lower, (size, 1)), "upper": jnp.tile(chain.input_upper, (size, 1)),
         "splits": jnp.zeros((size, num), jnp.float32), "rate": jnp.ones((size,), jnp.float32),
@@ -189,7 +165,7 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
                           ).at[0].set(value) for name, value in zip(fields, root)},
     }
     bound_children = jax.vmap(lambda lo, hi, s, a, b, rate: bound_subdomain(chain, objective, lo, hi, s, a, b,
-                                                                             iterations, learning_rate * rate, branching))
+                                                                             iterations, learning_rate * rate))
 
     def searching(state):
         r, pool, best = state
@@ -199,17 +175,16 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
         r, pool, best = state
         open_bounds = jnp.where(pool["bound"] < best, pool["bound"], jnp.inf)
         _, chosen = jax.lax.top_k(-open_bounds, batch)
-        lower, upper, splits, slopes, betas, rates, valid = _children(pool, chosen, num)
-        count = valid.shape[0] // batch
-        keep = jnp.tile(jnp.isfinite(open_bounds[chosen]), count) & valid
+        keep = jnp.tile(jnp.isfinite(open_bounds[chosen]), 2)
+        lower, upper, splits, slopes, betas, rates = _children(pool, chosen, num)
         results = dict(zip(fields, bound_children(lower, upper, splits, slopes, betas, rates)))
-        inherited = jnp.tile(pool["bound"][chosen], count)
+        inherited = jnp.tile(pool["bound"][chosen], 2)
         stalled = results["bound"] <= inherited  # the split did not help: its multipliers are not found yet
-        by_input = (results["branch"][:, 0] < 0) | (stalled & (lower.shape[1] <= INPUT_SPLIT_DIMENSIONS))
-        results["branch"] = jnp.where(by_input[:, None], results["coordinate"], results["branch"])
+        by_input = (results["branch"] < 0) | (stalled & (lower.shape[1] <= INPUT_SPLIT_DIMENSIONS))
+        results["branch"] = jnp.where(by_input, results["coordinate"], results["branch"])
         results["bound"] = jnp.maximum(results["bound"], inherited)
         best = jnp.minimum(best, jnp.min(jnp.where(keep, results["found"], jnp.inf)))
-        slots = jnp.where(keep, jnp.concatenate([chosen, 1 + r * fresh + jnp.arange(fresh)]), size)  # size: dropped
+        slots = jnp.where(keep, jnp.concatenate([chosen, 1 + r * batch + jnp.arange(batch)]), size)  # size: dropped
         new = {"lower": lower, "upper": upper, "splits": splits, "rate": rates, **results}
         return r + 1, {name: pool[name].at[slots].set(new[name], mode="drop") for name in pool}, best
 
@@ -219,16 +194,14 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
 
 
 def bab_bounds(net, box: Box, rounds: int = ROUNDS, batch: int = BATCH, iterations: int = ITERATIONS,
-               root_iterations: int = ROOT_ITERATIONS, learning_rate: float = LEARNING_RATE,
-               branching: int = BRANCHING) -> Box:
+               root_iterations: int = ROOT_ITERATIONS, learning_rate: float = LEARNING_RATE) -> Box:
     """Returns the branch-and-bound box of the flattened outputs (m,) over the flattened input box (n,), within CROWN's.
 
-    Budget: at most `rounds` rounds of `batch` subdomains per objective, each split on `branching`
-    neurons (or input coordinates) at once and its children bounded with `iterations` α-β steps (the
-    root with `root_iterations`); at most 2m (1 + 2**branching rounds batch) subdomain bounds in all.
+    Budget: at most `rounds` rounds of `batch` subdomains per objective, each bounded with `iterations`
+    α-β steps (the root with `root_iterations`); at most 2m (1 + 2 rounds batch) subdomain bounds in all.
     """
     chain = lower_network(net, box)
     size = chain.crown.lower.shape[0]
     lower, _ = jax.vmap(lambda c: minimum_by_branching(chain, c, rounds, batch, iterations, root_iterations,
-                                                       learning_rate, branching))(objective_rows(size))
+                                                       learning_rate))(objective_rows(size))
     return rows_to_box(lower, size).intersect(chain.crown)
