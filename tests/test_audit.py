@@ -222,6 +222,20 @@ def test_run_audit_writes_the_report_and_refuses_unknown_scenarios(tmp_path, mon
         audit.run_audit("nope", 10, tmp_path)
     with pytest.raises(SystemExit):
         audit.main(["scalar", "--out", str(tmp_path), "--executor", "dask"])
+    with pytest.raises(SystemExit):  # the scalar loop has no refinement policy
+        audit.main(["scalar", "--out", str(tmp_path), "--refine", "bab"])
+
+
+def test_guardian_audit_refine_sets_the_scenario_configs_refinement_policy(tmp_path, monkeypatch):
+    seen = []
+
+    def recording_family(config=None, cache_dir=None, filter_name="guardian", planted_bug=None):
+        seen.append(config)
+        return small_scalar_family()
+    monkeypatch.setitem(audit.FAMILIES, "taxinet", (recording_family, 5, 10))
+    audit.main(["taxinet", "--trials", "10", "--out", str(tmp_path), "--refine", "alpha-crown"])
+    assert seen and all(config.refine_method == "alpha-crown" for config in seen)
+    assert seen[0].camera == "render"  # the rest of the config is the scenario's default
 
 
 @pytest.mark.slow  # a planted bug fires in the default run's campaign test; the CLI path in test_run_audit

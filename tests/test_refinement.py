@@ -80,7 +80,6 @@ def _worst_successor_value(value_fn, state_set, u):
     return jnp.min(jax.vmap(value_fn.interpolate)(successors.reshape(-1, 1)))
 
 
-@pytest.mark.slow  # the policy itself is the default run's first test here
 def test_runtime_and_loop_use_the_same_policy(setup):
     crown, _, safety_filter, _ = setup
     tight = crown.with_method("alpha-crown")  # the same plumbing whatever the method; a cheap compile
@@ -90,10 +89,14 @@ def test_runtime_and_loop_use_the_same_policy(setup):
                       filter=safety_filter, dynamics=None, disturbance=None, eps=EPS, sampling_time=0.1,
                       refined_bounder=tight)
     step = jax.jit(loop.control_step)
-    for y in _observations()[::9]:
+    methods = set()
+    for y in _observations()[::2]:
         expected = decide(y)[1]
-        runtime = guardian.step(y, 1.0)
-        _, _, looped = step(y, 0.0)
+        runtime = guardian.step(y, 1.0)  # branched on the host: a second program where CROWN's X̄ intervenes
+        _, _, looped = step(y, 0.0)  # branched in the program (lax.cond)
         for decision in (runtime, looped):
             assert float(decision.applied_control) == pytest.approx(float(expected.applied_control))
             assert int(decision.bound_method) == int(expected.bound_method)
+            assert bool(decision.intervened) == bool(expected.intervened)
+        methods.add(int(expected.bound_method))
+    assert methods == {bound_method_code("crown"), bound_method_code("alpha-crown")}  # both branches were taken

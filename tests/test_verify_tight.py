@@ -82,6 +82,23 @@ def test_bab_converges_to_the_milp_range_on_small_relu_networks(radius, seed):
     assert close, gaps
 
 
+@settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(radius=st.floats(0.05, 1.0), seed=st.integers(0, 2**16), tolerance=st.sampled_from([0.01, 0.1]))
+def test_bab_with_a_tolerance_stops_that_close_to_the_milp_range_and_stays_sound(radius, seed, tolerance):
+    key = jax.random.PRNGKey(seed)
+    net = _mlp(key, [3, 8, 8, 2], "relu")
+    center = jax.random.normal(jax.random.fold_in(key, 1), (3,))
+    box = Box(center - radius, center + radius)
+    exact, crown = output_bounds(net, box, "milp"), output_bounds(net, box, "crown")
+    bab = jax.jit(lambda lo, hi: output_bounds(net, Box.tree_unflatten(None, (lo, hi)), "bab", rounds=128, batch=32,
+                                               tolerance=tolerance))(box.lower, box.upper)
+    scale = 1.0 + float(np.abs(np.concatenate([exact.lower, exact.upper])).max())
+    assert _inside(exact, bab, scale)
+    allowed = tolerance * np.asarray(crown.width) + TOL * scale
+    assert np.all(np.asarray(exact.lower - bab.lower) <= allowed)
+    assert np.all(np.asarray(bab.upper - exact.upper) <= allowed)
+
+
 @pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
 def test_bab_converges_to_the_milp_range_on_a_taxinet_shaped_network(seed):
     net = _taxinet_shaped(seed)

@@ -17,13 +17,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian.scenarios import taxinet
-from guardian.scenarios.common import call_times, latency_by_outcome
+from guardian.scenarios.common import call_times, latency_by_outcome, refine_budget
 from guardian.sets import Box
 from guardian.verify import output_bounds
 
 EPS = 0.021
-METHOD_BUDGETS = {"ibp": {}, "crown": {}, "alpha-crown": {}, "bab 4x8": {"rounds": 4, "batch": 8},
-                  "bab 8x4": {"rounds": 8, "batch": 4}, "bab 16x16": {"rounds": 16, "batch": 16}}
+REFINEMENT = refine_budget(taxinet.TaxinetConfig(refine_method="bab"))  # the runway scenario's bab refinement
+METHOD_BUDGETS = {"ibp": {}, "crown": {}, "alpha-crown": {}, "bab 8x4": {"rounds": 8, "batch": 4},
+                  f"bab {REFINEMENT['rounds']}x{REFINEMENT['batch']} tol {REFINEMENT['tolerance']:g}": REFINEMENT,
+                  "bab 16x16": {"rounds": 16, "batch": 16}}
 OUTPUTS = ("cross_track", "heading")
 
 
@@ -81,9 +83,8 @@ def refinement_latency(refine_method: str = "bab") -> dict:
     tight_loop = taxinet.make_loop(refined, safety_filter, observe, bounder,
                                    taxinet.make_refined_bounder(refined, bounder))
     observations = trajectory.perturbed_observations
-    return {"crown": latency_by_outcome(loop.control_step, observations, "crown"),
-            f"crown, {refine_method} when intervening": latency_by_outcome(tight_loop.control_step, observations,
-                                                                          "crown")}
+    return {"crown": latency_by_outcome(loop, observations),
+            f"crown, {refine_method} when intervening": latency_by_outcome(tight_loop, observations)}
 
 
 def run(num: int = 100) -> dict:
@@ -100,7 +101,8 @@ def markdown(results: dict) -> list[str]:
     lines = ["", f"## Verification methods (runway estimators, ε = {results['eps']}, {results['observations']} "
              "on-runway observations)", "",
              "Width of each method's box over the exact (MILP) range, per output: median (max); time per "
-             "jitted call. `bab RxB`: R rounds of B subdomains per output bound.", "",
+             "jitted call. `bab RxB`: R rounds of B subdomains per output bound (`tol t`: stopped once within t × "
+             "CROWN's width of the exact range; the runway's refinement budget).", "",
              "| network | method | cross-track ratio | heading ratio | median ms | p99 ms |",
              "| --- | --- | --- | --- | --- | --- |"]
     for network, rows in results["networks"].items():

@@ -133,7 +133,9 @@ def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | Non
     _, default_horizon, default_batch = FAMILIES[scenario]
     problem = build_problem(spec)
     horizon = default_horizon if horizon is None else horizon
+    refined = problem.loop.refined_bounder
     result = {"scenario": scenario, "planted_bug": planted_bug, "eps": float(np.max(problem.loop.eps)),
+              "refine_method": None if refined is None else refined.method,
               **campaign(spec, trials, horizon, seed, batch_size or default_batch, executor=executor)}
     if problem.assumptions is not None:
         result["assumption_1"] = problem.assumptions.summary()
@@ -149,8 +151,8 @@ def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | Non
 
 
 def main(argv=None) -> int:
-    """`guardian audit SCENARIO --trials N --out DIR [--executor ray --address ADDR]`: returns 0
-    with no violation, else 1."""
+    """`guardian audit SCENARIO --trials N --out DIR [--refine METHOD] [--executor ray --address ADDR]`:
+    returns 0 with no violation, else 1."""
     parser = argparse.ArgumentParser(prog="guardian audit", description=__doc__.splitlines()[0])
     parser.add_argument("scenario", choices=sorted(FAMILIES))
     parser.add_argument("--trials", type=int, default=10_000)
@@ -162,13 +164,19 @@ def main(argv=None) -> int:
     parser.add_argument("--planted-bug", choices=PLANTED_BUGS, default=None,
                         help="audit a deliberately unsound GUARDIAN (the campaign should fire)")
     parser.add_argument("--config", default=None, help="the scenario's config: a TOML/JSON/YAML file (default: its defaults)")
+    parser.add_argument("--refine", choices=("alpha-crown", "bab"), default=None,
+                        help="taxinet, landmarks: tighten X̄ with this method on the steps that would intervene")
     add_executor_arguments(parser)
     args = parser.parse_args(argv)
     config = None
-    if args.config is not None:
+    if args.config is not None or args.refine is not None:
         from guardian.cli import load_config, scenario_module
 
         config = load_config(scenario_module(args.scenario), args.config)
+        if args.refine is not None:
+            if not hasattr(config, "refine_method"):
+                parser.error(f"--refine: the {args.scenario} scenario has no refinement policy")
+            config = dataclasses.replace(config, refine_method=args.refine)
     result = run_audit(args.scenario, args.trials, args.out, args.seed, args.horizon, args.batch_size,
                        args.cache_dir, args.planted_bug, executor_from_args(args), config)
     keys = ("planted_bug", "attempts", "horizon", "violations", "omega_exits", "guarantee_steps", "guarantee_failures",

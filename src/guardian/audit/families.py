@@ -31,8 +31,8 @@ def scalar_problem(config=None, cache_dir=None, filter_name: str = "guardian", p
 
 def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", planted_bug: str | None = None) -> AuditProblem:
     """Returns the runway scenario's loop (3-D plant, (p_y, θ) filter, CROWN X̄ on camera pixels in
-    [0, 1]), with `planted_bug` planted in the filter where given; initial down-track positions are
-    drawn from [0, 1000] m."""
+    [0, 1], with the config's refinement policy), with `planted_bug` planted in the filter where given;
+    initial down-track positions are drawn from [0, 1000] m."""
     from guardian.scenarios import taxinet, taxinet_camera
     from guardian.systems.taxi import plant_disturbance_box
 
@@ -45,7 +45,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
     safety_filter = taxinet.make_filters(config, value_fn, assumptions)[filter_name]
     if planted_bug is not None:
         safety_filter = plant_bug(safety_filter, planted_bug)
-    loop = taxinet.make_loop(config, safety_filter, observe, bounder)
+    loop = taxinet.make_loop(config, safety_filter, observe, bounder, taxinet.make_refined_bounder(config, bounder))
 
     def lift(key, states):
         down_track = jax.random.uniform(key, (states.shape[0], 1), minval=0.0, maxval=1000.0)

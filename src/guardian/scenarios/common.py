@@ -111,9 +111,12 @@ def step_latency(fn: Callable, *args, repeats: int = 200) -> dict:
             "repeats": repeats}
 
 
-def refine_budget(method: str | None, rounds: int, batch: int) -> dict:
-    """Returns the budget keywords of a refinement method: rounds and batch for "bab", none otherwise."""
-    return {"rounds": rounds, "batch": batch} if method == "bab" else {}
+def refine_budget(config) -> dict:
+    """Returns the budget keywords of a config's refinement method: its rounds, batch and tolerance
+    for "bab" (`guardian.verify.bab.bab_bounds`), none otherwise."""
+    if config.refine_method != "bab":
+        return {}
+    return {"rounds": config.refine_rounds, "batch": config.refine_batch, "tolerance": config.refine_tolerance}
 
 
 def bound_method_counts(decisions) -> dict:
@@ -133,25 +136,35 @@ def state_set_widths(state_sets, names: tuple[str, ...], scales=None) -> dict:
             for i, name in enumerate(names)}
 
 
-def latency_by_outcome(control_step: Callable, observations, first_method: str, repeats: int = 20) -> dict:
-    """Returns median and p99 time (ms) of the jitted `control_step(y, t)` over a run's received observations
-    (T, n_y), by outcome: "passing" and "intervening" on the X̄ of `first_method`, and "refined: ..."
-    where that X̄ would have intervened and the refined one decided."""
-    from guardian.filters.base import bound_method_code
+def latency_by_outcome(loop, observations, repeats: int = 20) -> dict:
+    """Returns median and p99 time (ms) of the loop's control step at t = 0 over a run's received
+    observations (T, n_y), by outcome: "passing" and "intervening" on the X̄ of the loop's bounder, and
+    "refined: ..." where that X̄ would have intervened and the `refined_bounder`'s decided.
 
-    step = jax.jit(control_step)
+    As in `guardian.Guardian`, the refinement policy is branched on the host: a step runs the first
+    bounder's jitted program and, only where it intervenes, the refined bounder's."""
+    first = jax.jit(dataclasses.replace(loop, refined_bounder=None).control_step)
+    refined = None if loop.refined_bounder is None else jax.jit(
+        dataclasses.replace(loop, bounder=loop.refined_bounder, refined_bounder=None).control_step)
+
+    def step(y):
+        decision = first(y, 0.0)[2]
+        if refined is not None and np.any(np.asarray(decision.intervened)):
+            return refined(y, 0.0)[2], True
+        return decision, False
+
     times = {}
     for y in observations:
-        decision = jax.block_until_ready(step(y, 0.0))[2]
-        refined = int(np.asarray(decision.bound_method).reshape(-1)[0]) != bound_method_code(first_method)
-        outcome = ("refined: " if refined else "") + ("intervening" if np.any(decision.intervened) else "passing")
-        times.setdefault(outcome, []).extend(call_times(step, y, 0.0, repeats=repeats, warmup=0))
+        decision, was_refined = step(y)
+        outcome = ("refined: " if was_refined else "") + ("intervening" if np.any(decision.intervened) else "passing")
+        times.setdefault(outcome, []).extend(call_times(lambda: step(y)[0], repeats=repeats, warmup=0))
     return {outcome: {"median_ms": float(np.median(t) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3),
                       "steps": len(t) // repeats} for outcome, t in sorted(times.items())}
 
 
 def add_bound_arguments(parser, config_class) -> None:
-    """Adds --bound-method, --refine and --refine-rounds/--refine-batch (the X̄ verification options)."""
+    """Adds --bound-method, --refine and --refine-rounds/--refine-batch/--refine-tolerance (the X̄
+    verification options)."""
     from guardian.verify import JITTABLE_METHODS
 
     parser.add_argument("--bound-method", choices=JITTABLE_METHODS, default=None,
@@ -160,10 +173,12 @@ def add_bound_arguments(parser, config_class) -> None:
                         help="tighten X̄ with this method on the steps that would intervene (default: the config's)")
     parser.add_argument("--refine-rounds", type=int, default=None, help="bab refinement: rounds per output bound")
     parser.add_argument("--refine-batch", type=int, default=None, help="bab refinement: subdomains per round")
+    parser.add_argument("--refine-tolerance", type=float, default=None,
+                        help="bab refinement: stop once each bound is within this fraction of CROWN's width of exact")
 
 
 def bound_options(args, base) -> dict:
     """Returns the config fields set by `add_bound_arguments`' options (the base's where not given)."""
     given = {"bound_method": args.bound_method, "refine_method": args.refine, "refine_rounds": args.refine_rounds,
-             "refine_batch": args.refine_batch}
+             "refine_batch": args.refine_batch, "refine_tolerance": args.refine_tolerance}
     return {name: getattr(base, name) if value is None else value for name, value in given.items()}

@@ -117,6 +117,7 @@ class LandmarksConfig:
     refine_method: str | None = None  # tighter method for the steps that would intervene ("alpha-crown", "bab")
     refine_rounds: int = 4  # "bab" budget per output bound: rounds × batch subdomains
     refine_batch: int = 8
+    refine_tolerance: float = 0.001  # "bab" stops once within this fraction of CROWN's width of the exact range
     latency_repeats: int = 300
     seed: int = 0
 
@@ -295,8 +296,7 @@ def make_refined_bounder(config: LandmarksConfig, bounder: CrownBounder) -> Crow
     """Returns the `refine_method` bounder of the steps that would intervene, or None without refinement."""
     if config.refine_method is None:
         return None
-    return bounder.with_method(config.refine_method,
-                               **refine_budget(config.refine_method, config.refine_rounds, config.refine_batch))
+    return bounder.with_method(config.refine_method, **refine_budget(config))
 
 
 def make_loop(config: LandmarksConfig, layout: str, safety_filter: SafetyFilter, bounder: CrownBounder) -> ClosedLoop:

@@ -99,8 +99,9 @@ class TaxinetConfig:
     recursive_state_set: bool = True  # X̄_t ∩ f(X̄_{t-1}, u, D) (guardian.sim); False: the paper's X̄_t alone
     bound_method: str = "crown"  # verification method of X̄ on every step (guardian.verify.JITTABLE_METHODS)
     refine_method: str | None = None  # tighter method for the steps that would intervene ("alpha-crown", "bab")
-    refine_rounds: int = 8  # "bab" budget per output bound: rounds × batch subdomains (docs/performance.md)
-    refine_batch: int = 4
+    refine_rounds: int = 12  # "bab" budget per output bound: rounds × batch subdomains (docs/performance.md)
+    refine_batch: int = 2
+    refine_tolerance: float = 0.001  # "bab" stops once within this fraction of CROWN's width of the exact range
     seed: int = 0
 
     def value_function_config(self) -> dict:
@@ -180,8 +181,7 @@ def make_refined_bounder(config: TaxinetConfig, bounder: "HeadingInRadians") -> 
     """Returns the `refine_method` bounder of the steps that would intervene, or None without refinement."""
     if config.refine_method is None:
         return None
-    budget = refine_budget(config.refine_method, config.refine_rounds, config.refine_batch)
-    return HeadingInRadians(bounder.bounder.with_method(config.refine_method, **budget))
+    return HeadingInRadians(bounder.bounder.with_method(config.refine_method, **refine_budget(config)))
 
 
 def make_filters(config: TaxinetConfig, value_fn, assumptions=None) -> dict:

@@ -33,8 +33,7 @@ def latency_parts(config: TaxinetConfig, loop: ClosedLoop, trajectory: Trajector
     state_set = loop.bounder.bounds(y, config.eps)
     u_nominal = loop.nominal(loop.bounder.estimate(y), 0.0)
     parts = {"control_step": step_latency(jax.jit(loop.control_step), y, jnp.float32(0.0)),
-             **({"control_step_by_outcome": latency_by_outcome(loop.control_step, trajectory.perturbed_observations,
-                                                              loop.bounder.method)}
+             **({"control_step_by_outcome": latency_by_outcome(loop, trajectory.perturbed_observations)}
                 if loop.refined_bounder is not None else {})}
     if isinstance(loop.filter, GuardianFilter):
         parts["crown"] = step_latency(jax.jit(loop.bounder.bounds), y, config.eps)

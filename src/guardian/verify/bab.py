@@ -31,13 +31,16 @@ output value found so far (the objective at the minimizer of each subdomain's li
 point of the box) is dropped. The bound returned is min(open subdomains' bounds, best value
 found): sound after any number of rounds, the exact minimum once they meet. The search stops after
 `rounds` rounds, or earlier once no subdomain is open (the bound then equals the best value found;
-further rounds would change nothing). The budget is `rounds` × `batch` subdomains
-(static), so results are deterministic; jit-able and vmappable (under vmap the search runs until
-every lane has stopped).
+further rounds would change nothing), or, with a `tolerance`, once the bound is within `tolerance` ×
+CROWN's width of the objective of the best value found (so within that of the exact minimum). The
+budget is `rounds` × `batch` subdomains (static) and the stopping rules depend on the bounds alone,
+so results are deterministic; jit-able and vmappable (under vmap the search runs until every lane
+has stopped).
 
 The search on the runway networks is limited by depth, not width (docs/performance.md): the
 render estimator's widths at 4 rounds are the same with 8 or 32 subdomains per round, and improve
-with more rounds; a round's time grows with the subdomains it bounds.
+with more rounds; a round's time grows with the subdomains it bounds (the runway's refinement
+budget is 12 rounds × 2, tolerance 0.001).
 
 Neurons of other activations (sigmoid, tanh, clip) keep CROWN's relaxation and are never split;
 input splitting still converges for them as the boxes shrink, only slower.
@@ -149,9 +152,11 @@ def _children(pool, chosen, num_neurons: int):
 
 
 def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int, iterations: int,
-                         root_iterations: int, learning_rate: float) -> tuple[jax.Array, jax.Array]:
-    """Returns (lower bound, best value found) of min over the box of objective (m,) · output."""
+                         root_iterations: int, learning_rate: float, tolerance: float = 0.0) -> tuple[jax.Array, jax.Array]:
+    """Returns (lower bound, best value found) of min over the box of objective (m,) · output; the search
+    stops once the bound is within `tolerance` × CROWN's width of the objective of the best value found."""
     num = sum(lo.shape[0] for lo in chain.pre_lower)
+    gap = tolerance * jnp.abs(objective) @ chain.crown.width
     size = 1 + max(rounds, 1) * batch  # top_k needs at least `batch` slots
     zeros = jnp.zeros((num,), jnp.float32)
     root = bound_subdomain(chain, objective, chain.input_lower, chain.input_upper, zeros,
@@ -169,7 +174,7 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
 
     def searching(state):
         r, pool, best = state
-        return (r < rounds) & jnp.any(pool["bound"] < best)
+        return (r < rounds) & jnp.any(pool["bound"] < best - gap)
 
     def one_round(state):
         r, pool, best = state
@@ -194,14 +199,18 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
 
 
 def bab_bounds(net, box: Box, rounds: int = ROUNDS, batch: int = BATCH, iterations: int = ITERATIONS,
-               root_iterations: int = ROOT_ITERATIONS, learning_rate: float = LEARNING_RATE) -> Box:
+               root_iterations: int = ROOT_ITERATIONS, learning_rate: float = LEARNING_RATE,
+               tolerance: float = 0.0) -> Box:
     """Returns the branch-and-bound box of the flattened outputs (m,) over the flattened input box (n,), within CROWN's.
 
     Budget: at most `rounds` rounds of `batch` subdomains per objective, each bounded with `iterations`
     α-β steps (the root with `root_iterations`); at most 2m (1 + 2 rounds batch) subdomain bounds in all.
+    With `tolerance` > 0 the searches stop once every bound is within `tolerance` × CROWN's width of that
+    output of a value the network attains: each face of the box is then at most that far outside the
+    exact range (0: search until the budget is spent or no subdomain is open).
     """
     chain = lower_network(net, box)
     size = chain.crown.lower.shape[0]
     lower, _ = jax.vmap(lambda c: minimum_by_branching(chain, c, rounds, batch, iterations, root_iterations,
-                                                       learning_rate))(objective_rows(size))
+                                                       learning_rate, tolerance))(objective_rows(size))
     return rows_to_box(lower, size).intersect(chain.crown)
