@@ -24,6 +24,13 @@ def isolated_cache(tmp_path_factory):
     shared.mkdir(exist_ok=True)
     mp = pytest.MonkeyPatch()
     mp.setenv("GUARDIAN_CACHE_DIR", str(shared))
+    if os.environ.get("GUARDIAN_TEST_JAX_CACHE", "1") == "1":
+        # XLA programs too: many tests compile the same ones (a filter step, CROWN on one network)
+        # from their own closures; the persistent cache keys them by their HLO, for all workers.
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", str(shared / "jax"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     yield
     mp.undo()
 

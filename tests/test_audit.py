@@ -1,6 +1,7 @@
 """A small soundness campaign: the adversary breaks the point-estimate HJ filter but not GUARDIAN."""
 
 import dataclasses
+import importlib
 import json
 
 import jax
@@ -227,15 +228,18 @@ def test_run_audit_writes_the_report_and_refuses_unknown_scenarios(tmp_path, mon
 
 
 def test_guardian_audit_refine_sets_the_scenario_configs_refinement_policy(tmp_path, monkeypatch):
-    seen = []
+    campaign = importlib.import_module("guardian.audit.campaign")  # the module (the package exports a function so named)
 
-    def recording_family(config=None, cache_dir=None, filter_name="guardian", planted_bug=None):
-        seen.append(config)
-        return small_scalar_family()
-    monkeypatch.setitem(audit.FAMILIES, "taxinet", (recording_family, 5, 10))
-    audit.main(["taxinet", "--trials", "10", "--out", str(tmp_path), "--refine", "alpha-crown"])
-    assert seen and all(config.refine_method == "alpha-crown" for config in seen)
-    assert seen[0].camera == "render"  # the rest of the config is the scenario's default
+    class Recorded(Exception):
+        pass
+
+    def recording_run_audit(scenario, trials, out, *args):
+        raise Recorded(args[-1])  # the scenario config
+    monkeypatch.setattr(campaign, "run_audit", recording_run_audit)
+    with pytest.raises(Recorded) as recorded:
+        audit.main(["taxinet", "--trials", "10", "--out", str(tmp_path), "--refine", "alpha-crown"])
+    config = recorded.value.args[0]
+    assert config.refine_method == "alpha-crown" and config.camera == "render"  # else the scenario's defaults
 
 
 @pytest.mark.slow  # a planted bug fires in the default run's campaign test; the CLI path in test_run_audit

@@ -30,7 +30,7 @@ def test_passes_the_nominal_control_when_phi_is_nonnegative(guardian):
 
 
 def test_intervenes_near_the_boundary_and_pushes_inward(guardian):
-    decision = guardian.step(box(-0.999, -0.6), jnp.float32(-1.0))
+    decision = jax.jit(guardian.step)(box(-0.999, -0.6), jnp.float32(-1.0))
     assert bool(decision.intervened)
     assert float(decision.phi_nominal) < 0
     assert float(decision.applied_control) > 0.9  # maximal push away from the lower bound
@@ -41,7 +41,7 @@ def test_phi_is_sound_against_sampled_successors(guardian):
     key = jax.random.PRNGKey(0)
     for lo, hi, u in [(-0.99, -0.5, -0.3), (0.1, 0.95, 1.0), (-0.2, 0.3, 0.0)]:
         state_set = box(lo, hi)
-        phi = float(guardian.phi(state_set, u))
+        phi = float(jax.jit(guardian.phi)(state_set, jnp.float32(u)))
         xs = state_set.sample(key, 200)
         ds = SYSTEM.sample_disturbance(key, (200,))
         successors = jax.vmap(lambda x, d: SYSTEM.step(x, u, d))(xs, ds)
@@ -53,12 +53,12 @@ def test_ties_break_toward_the_nominal_control(guardian):
     # deep inside the safe set every control is equally safe at the value's plateau? No:
     # V = 1 - |x| favors moving to 0; with X̄ symmetric about 0 and u_nominal invalid (forced
     # intervention) the best control is 0 within the tie tolerance.
-    u_star = float(guardian.safe_control(box(-0.3, 0.3), jnp.float32(0.05)))
+    u_star = float(jax.jit(guardian.safe_control)(box(-0.3, 0.3), jnp.float32(0.05)))
     assert abs(u_star) <= 0.1
 
 
 def test_a_state_set_whose_successors_leave_the_grid_intervenes_and_is_flagged(guardian):
-    decision = guardian.step(box(-1.7, -0.8), jnp.float32(-1.0))
+    decision = jax.jit(guardian.step)(box(-1.7, -0.8), jnp.float32(-1.0))
     assert int(decision.fault) & FAULT_OFF_GRID
     assert bool(decision.intervened) and np.isneginf(float(decision.phi_nominal))
     assert float(decision.applied_control) > 0.9  # the part of X̄ on the grid asks for a push up
@@ -78,14 +78,14 @@ def test_a_state_set_partly_off_the_grid_passes_the_nominal_when_every_successor
     value_fn, _ = solve_discrete(system, Grid((-1.0,), (1.0,), (41,)))
     filter_ = GuardianFilter(system, value_fn)
     partly_off = box(0.8, 1.3)
-    decision = filter_.step(partly_off, jnp.float32(0.2))
+    decision = jax.jit(filter_.step)(partly_off, jnp.float32(0.2))
     assert not bool(decision.intervened) and int(decision.fault) == 0
     assert float(decision.applied_control) == pytest.approx(0.2) and float(decision.phi_nominal) >= 0
     states = jnp.linspace(0.8, 1.3, 51)[:, None]  # 30 of them off the grid
     for d in (-0.01, 0.01):
         successors = jax.vmap(lambda x: system.step(x, 0.2, jnp.array([d])))(states)
         assert np.all(np.asarray(jax.vmap(value_fn.interpolate)(successors)) >= float(decision.phi_nominal))
-    decision = filter_.step(box(0.8, 3.0), jnp.float32(0.2))
+    decision = jax.jit(filter_.step)(box(0.8, 3.0), jnp.float32(0.2))
     assert bool(decision.intervened) and int(decision.fault) == FAULT_OFF_GRID
     assert np.isneginf(float(decision.phi_nominal))
 
@@ -96,7 +96,7 @@ def test_nan_state_set_and_nan_nominal_fall_back(guardian):
     assert int(decision.fault) & FAULT_INVALID_STATE_SET
     assert np.isfinite(float(decision.applied_control))
     assert bool(decision.intervened)  # the whole grid is not safe for u = 0.3
-    decision = guardian.step(box(-0.1, 0.1), jnp.float32(jnp.nan))
+    decision = jax.jit(guardian.step)(box(-0.1, 0.1), jnp.float32(jnp.nan))
     assert int(decision.fault) & FAULT_INVALID_NOMINAL and bool(decision.intervened)
     assert np.isfinite(float(decision.applied_control))
 
@@ -105,17 +105,17 @@ def test_hj_filter_and_pass_through(guardian):
     hj = HJFilter(SYSTEM, guardian.value_fn)
     assert not hj.uses_state_set
     point = Box.point(np.array([-0.995]))
-    decision = hj.step(point, jnp.float32(-1.0))
+    decision = jax.jit(hj.step)(point, jnp.float32(-1.0))
     assert bool(decision.intervened) and float(decision.applied_control) > 0
     passthrough = PassThrough(SYSTEM.control_lower, SYSTEM.control_upper)
-    decision = passthrough.step(point, jnp.float32(-3.0))
+    decision = jax.jit(passthrough.step)(point, jnp.float32(-3.0))
     assert float(decision.applied_control) == -1.0 and not bool(decision.intervened)
 
 
 def test_uninformative_state_set_gets_the_most_conservative_control_not_the_nominal(guardian):
     # X̄ covers the whole grid: every successor leaves it and Φ cannot rank controls; the
     # filter must not fall back to u_nominal = -1 but hold the centre of the set (u = 0)
-    decision = guardian.step(box(-5.0, 5.0), jnp.float32(-1.0))
+    decision = jax.jit(guardian.step)(box(-5.0, 5.0), jnp.float32(-1.0))
     assert int(decision.fault) & FAULT_OFF_GRID and bool(decision.intervened)
     assert abs(float(decision.applied_control)) < 0.15
 
@@ -136,11 +136,11 @@ def test_u_star_ignores_the_part_of_the_state_set_no_control_can_save():
     value_fn, _ = taxinet.build_value_function(config)
     system = taxinet.make_system(config)
     state_set = Box(np.array([-12.5, np.radians(-39.0)]), np.array([3.9, np.radians(-6.5)]))
-    hull = value_fn.safe_hull(state_set)
+    hull = jax.jit(value_fn.safe_hull)(state_set)
     assert float(hull.lower[0]) >= -10.5  # the cells past the left edge are all V < 0
     filter_ = GuardianFilter(system, value_fn)
-    phis = filter_.phis(state_set, jnp.array([system.control_lower, system.control_upper]))
+    phis = jax.jit(filter_.phis)(state_set, jnp.array([system.control_lower, system.control_upper]))
     assert abs(float(phis[1] - phis[0])) < 1e-6  # over all of X̄, Φ cannot tell left from right
-    decision = filter_.step(state_set, jnp.float32(system.control_lower))  # nominal: full left
+    decision = jax.jit(filter_.step)(state_set, jnp.float32(system.control_lower))  # nominal: full left
     assert bool(decision.intervened)
     assert float(decision.applied_control) == pytest.approx(system.control_upper)  # full right

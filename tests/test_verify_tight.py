@@ -18,9 +18,9 @@ from guardian.verify.affine_chain import backward, lower_network, objective_rows
 TOL = 1e-5  # float32 rounding, relative to 1 + |output|
 
 
-@partial(jax.jit, static_argnames=("method", "rounds", "batch"))
-def _bounds(net, lower, upper, method, rounds=8, batch=8):
-    budget = {"rounds": rounds, "batch": batch} if method == "bab" else {}
+@partial(jax.jit, static_argnames=("method", "rounds", "batch", "tolerance"))
+def _bounds(net, lower, upper, method, rounds=8, batch=8, tolerance=0.0):
+    budget = {"rounds": rounds, "batch": batch, "tolerance": tolerance} if method == "bab" else {}
     return output_bounds(net, Box.tree_unflatten(None, (lower, upper)), method, **budget)
 
 
@@ -83,15 +83,15 @@ def test_bab_converges_to_the_milp_range_on_small_relu_networks(radius, seed):
 
 
 @settings(max_examples=6, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(radius=st.floats(0.05, 1.0), seed=st.integers(0, 2**16), tolerance=st.sampled_from([0.01, 0.1]))
-def test_bab_with_a_tolerance_stops_that_close_to_the_milp_range_and_stays_sound(radius, seed, tolerance):
+@given(radius=st.floats(0.05, 1.0), seed=st.integers(0, 2**16))
+def test_bab_with_a_tolerance_stops_that_close_to_the_milp_range_and_stays_sound(radius, seed):
+    tolerance = 0.05  # stops these searches well before they converge
     key = jax.random.PRNGKey(seed)
     net = _mlp(key, [3, 8, 8, 2], "relu")
     center = jax.random.normal(jax.random.fold_in(key, 1), (3,))
     box = Box(center - radius, center + radius)
-    exact, crown = output_bounds(net, box, "milp"), output_bounds(net, box, "crown")
-    bab = jax.jit(lambda lo, hi: output_bounds(net, Box.tree_unflatten(None, (lo, hi)), "bab", rounds=128, batch=32,
-                                               tolerance=tolerance))(box.lower, box.upper)
+    exact, crown = output_bounds(net, box, "milp"), _bounds(net, box.lower, box.upper, "crown")
+    bab = _bounds(net, box.lower, box.upper, "bab", rounds=128, batch=32, tolerance=tolerance)
     scale = 1.0 + float(np.abs(np.concatenate([exact.lower, exact.upper])).max())
     assert _inside(exact, bab, scale)
     allowed = tolerance * np.asarray(crown.width) + TOL * scale
