@@ -83,8 +83,7 @@ def refinement_latency(refine_method: str = "bab") -> dict:
     tight_loop = taxinet.make_loop(refined, safety_filter, observe, bounder,
                                    taxinet.make_refined_bounder(refined, bounder))
     observations = trajectory.perturbed_observations
-    return {"crown": latency_by_outcome(loop, observations),
-            f"crown, {refine_method} when intervening": latency_by_outcome(tight_loop, observations)}
+    return latency_by_outcome({"crown": loop, f"crown, {refine_method} when intervening": tight_loop}, observations)
 
 
 def run(num: int = 100) -> dict:

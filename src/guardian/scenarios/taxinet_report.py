@@ -32,9 +32,9 @@ def latency_parts(config: TaxinetConfig, loop: ClosedLoop, trajectory: Trajector
     y = trajectory.perturbed_observations[config.num_steps // 2]
     state_set = loop.bounder.bounds(y, config.eps)
     u_nominal = loop.nominal(loop.bounder.estimate(y), 0.0)
-    parts = {"control_step": step_latency(jax.jit(loop.control_step), y, jnp.float32(0.0)),
-             **({"control_step_by_outcome": latency_by_outcome(loop, trajectory.perturbed_observations)}
-                if loop.refined_bounder is not None else {})}
+    parts = {"control_step": step_latency(jax.jit(loop.control_step), y, jnp.float32(0.0))}
+    if loop.refined_bounder is not None:
+        parts["control_step_by_outcome"] = latency_by_outcome({"loop": loop}, trajectory.perturbed_observations)["loop"]
     if isinstance(loop.filter, GuardianFilter):
         parts["crown"] = step_latency(jax.jit(loop.bounder.bounds), y, config.eps)
         parts["phi"] = step_latency(jax.jit(loop.filter.phi), state_set, u_nominal)
