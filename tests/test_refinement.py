@@ -92,8 +92,8 @@ def test_runtime_and_loop_use_the_same_policy(setup):
     methods = set()
     for y in _observations()[::2]:
         expected = decide(y)[1]
-        runtime = guardian.step(y, 1.0)  # branched on the host: a second program where CROWN's X̄ intervenes
-        _, _, looped = step(y, 0.0)  # branched in the program (lax.cond)
+        runtime = guardian.step(y, 1.0)
+        _, _, looped = step(y, 0.0)
         for decision in (runtime, looped):
             assert float(decision.applied_control) == pytest.approx(float(expected.applied_control))
             assert int(decision.bound_method) == int(expected.bound_method)

@@ -44,8 +44,7 @@ class Guardian:
     `safety_filter` is usually a GuardianFilter; `eps` the attack budget (scalar or per input);
     `observation_dim` the estimator's input size n_y (checked at every step); `refined_bounder`,
     optional, a tighter bounder (e.g. `bounder.with_method("bab")`) used only on the steps that
-    would intervene: the policy of `guardian.bounds.bounded_decision`, branched here on the host
-    (two jitted programs), so that a passing step runs only the first bounder's program.
+    would intervene (`guardian.bounds.bounded_decision`), inside the same jitted step.
     """
 
     safety_filter: SafetyFilter
@@ -54,7 +53,6 @@ class Guardian:
     observation_dim: int
     refined_bounder: StateBounder | None = None
     _step: object = field(init=False, repr=False)
-    _refined_step: object = field(init=False, repr=False)
     _fallback: object = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -64,12 +62,11 @@ class Guardian:
         if eps.ndim not in (0, 1) or (eps.ndim == 1 and eps.shape != (self.observation_dim,)):
             raise ValueError(f"eps must be a scalar or shape ({self.observation_dim},), got {eps.shape}")
 
-        def step(bounder):
-            return jax.jit(lambda observation, u_nominal: bounded_decision(self.safety_filter, bounder, observation,
-                                                                           self.eps, u_nominal)[1])
+        def step(observation, u_nominal):
+            return bounded_decision(self.safety_filter, self.bounder, observation, self.eps, u_nominal,
+                                    refined_bounder=self.refined_bounder)[1]
 
-        self._step = step(self.bounder)
-        self._refined_step = None if self.refined_bounder is None else step(self.refined_bounder)
+        self._step = jax.jit(step)
         self._fallback = jax.jit(self._widest_set_step)
 
     def _widest_set_step(self, u_nominal):
@@ -92,12 +89,8 @@ class Guardian:
         if observation.shape != (self.observation_dim,) or not np.isfinite(observation).all():
             log.warning("invalid observation (shape %s): fallback control", observation.shape)
             return self._faulted(u_nominal, FAULT_INVALID_OBSERVATION)
-        u_nominal = jnp.asarray(u_nominal, jnp.float32)
         try:
-            decision = self._step(observation, u_nominal)
-            if self._refined_step is not None and np.any(np.asarray(decision.intervened)):
-                decision = self._refined_step(observation, u_nominal)
-            return decision
+            return self._step(observation, jnp.asarray(u_nominal, jnp.float32))
         except Exception as error:  # a bounder fault must not crash the control loop
             log.error("state bounder failed (%s): fallback control", error)
             return self._faulted(u_nominal, FAULT_BOUNDER_ERROR)

@@ -137,39 +137,25 @@ def state_set_widths(state_sets, names: tuple[str, ...], scales=None) -> dict:
 
 
 def latency_by_outcome(loops: dict, observations, repeats: int = 20) -> dict:
-    """Returns, per loop of `loops` (name -> ClosedLoop), median and p99 time (ms) of its control step at
-    t = 0 over a run's received observations (T, n_y), by outcome: "passing" and "intervening" on the X̄
-    of the loop's bounder, and "refined: ..." where that X̄ would have intervened and the loop's
-    `refined_bounder` decided. The loops are timed in turn on each observation (`repeats` calls each),
-    so a change of the machine's load shows in all of them alike.
+    """Returns, per loop of `loops` (name -> ClosedLoop), median and p99 time (ms) of its jitted control
+    step at t = 0 over a run's received observations (T, n_y), by outcome: "passing" and "intervening"
+    on the X̄ of the loop's bounder, and "refined: ..." where that X̄ would have intervened and the
+    loop's `refined_bounder` decided. The loops are timed in turn on each observation (`repeats` calls
+    each), so a change of the machine's load shows in all of them alike."""
+    from guardian.filters.base import bound_method_code
 
-    As in `guardian.Guardian`, the refinement policy is branched on the host: a step runs the first
-    bounder's jitted program and, only where it intervenes, the refined bounder's."""
-    steps = {name: _host_branched_step(loop) for name, loop in loops.items()}
+    steps = {name: jax.jit(loop.control_step) for name, loop in loops.items()}
     times = {name: {} for name in loops}
     for y in observations:
         for name, step in steps.items():
-            decision, was_refined = step(y)
-            outcome = ("refined: " if was_refined else "") + ("intervening" if np.any(decision.intervened) else "passing")
-            times[name].setdefault(outcome, []).extend(call_times(lambda: step(y)[0], repeats=repeats, warmup=0))
+            decision = jax.block_until_ready(step(y, 0.0))[2]
+            refined = int(np.asarray(decision.bound_method).reshape(-1)[0]) != \
+                bound_method_code(loops[name].bounder.method)
+            outcome = ("refined: " if refined else "") + ("intervening" if np.any(decision.intervened) else "passing")
+            times[name].setdefault(outcome, []).extend(call_times(step, y, 0.0, repeats=repeats, warmup=0))
     return {name: {outcome: {"median_ms": float(np.median(t) * 1e3), "p99_ms": float(np.percentile(t, 99) * 1e3),
                              "steps": len(t) // repeats} for outcome, t in sorted(by_outcome.items())}
             for name, by_outcome in times.items()}
-
-
-def _host_branched_step(loop) -> Callable:
-    """Returns y -> (Decision, refined): the loop's control step at t = 0, with its refinement policy
-    branched on the host (the first bounder's program, then the refined one's where it intervenes)."""
-    first = jax.jit(dataclasses.replace(loop, refined_bounder=None).control_step)
-    refined = None if loop.refined_bounder is None else jax.jit(
-        dataclasses.replace(loop, bounder=loop.refined_bounder, refined_bounder=None).control_step)
-
-    def step(y):
-        decision = first(y, 0.0)[2]
-        if refined is not None and np.any(np.asarray(decision.intervened)):
-            return refined(y, 0.0)[2], True
-        return decision, False
-    return step
 
 
 def add_bound_arguments(parser, config_class) -> None:
