@@ -11,7 +11,7 @@ from test_verify_soundness import _mlp
 from guardian import Guardian
 from guardian.bounds import bounded_decision
 from guardian.filters import GuardianFilter
-from guardian.filters.base import bound_method_code
+from guardian.filters.base import SafetyFilter, bound_method_code
 from guardian.nn import Network, Normalization
 from guardian.reach import Grid, SolverConfig, solve_discrete
 from guardian.sim import ClosedLoop
@@ -100,3 +100,24 @@ def test_runtime_and_loop_use_the_same_policy(setup):
             assert bool(decision.intervened) == bool(expected.intervened)
         methods.add(int(expected.bound_method))
     assert methods == {bound_method_code("crown"), bound_method_code("alpha-crown")}  # both branches were taken
+
+
+def test_the_filter_refines_inside_its_intervention_branch_as_deciding_twice_would(setup):
+    """GuardianFilter.refined_step (the tight X̄ computed inside its intervention branch) returns what the
+    reference policy of SafetyFilter.refined_step does: the step on CROWN's X̄, then, where it
+    intervened, the step on the tight X̄."""
+    crown, _, safety_filter, _ = setup
+    tight = crown.with_method("alpha-crown")
+
+    @jax.jit
+    def both(y):
+        args = (crown.bounds(y, EPS), jnp.int32(0), jnp.float32(1.0), lambda: (tight.bounds(y, EPS), jnp.int32(1)))
+        return safety_filter.refined_step(*args), SafetyFilter.refined_step(safety_filter, *args)
+
+    outcomes = set()
+    for y in _observations():
+        placed, reference = both(y)
+        for a, b in zip(jax.tree_util.tree_leaves(placed), jax.tree_util.tree_leaves(reference)):
+            np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-6, atol=1e-6)
+        outcomes.add((int(placed[1]), bool(placed[2].intervened)))
+    assert outcomes == {(0, False), (1, False), (1, True)}  # CROWN passes, the tight set passes, both intervene

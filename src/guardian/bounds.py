@@ -109,16 +109,15 @@ def bounded_decision(safety_filter: SafetyFilter, bounder: StateBounder, observa
 
     The anytime refinement policy: cheap bounds on every step, tight ones only on the steps that
     would otherwise intervene. The Decision records the method of its X̄ (`bound_method`) and
-    FAULT_INCONSISTENT_STATE_SET where X̄ ∩ prior was empty. Jit-able; under vmap both branches run.
+    FAULT_INCONSISTENT_STATE_SET where X̄ ∩ prior was empty. The filter's `refined_step` places the
+    refinement (GuardianFilter: inside its intervention branch, so a passing step runs CROWN and one
+    Φ alone). Jit-able; under vmap both branches run.
     """
-    def decide(bounder_):
+    def state_set_of(bounder_) -> tuple:
         state_set, inconsistent = bounded_state_set(bounder_, observation, eps, prior)
-        decision = safety_filter.step(state_set, u_nominal)
-        fault = decision.fault | jnp.where(inconsistent, FAULT_INCONSISTENT_STATE_SET, 0).astype(decision.fault.dtype)
-        return state_set, dataclasses.replace(decision, fault=fault,
-                                              bound_method=jnp.int32(bound_method_code(getattr(bounder_, "method", ""))))
+        return state_set, (inconsistent, jnp.int32(bound_method_code(getattr(bounder_, "method", ""))))
 
-    state_set, decision = decide(bounder)
-    if refined_bounder is None:
-        return state_set, decision
-    return jax.lax.cond(jnp.any(decision.intervened), lambda: decide(refined_bounder), lambda: (state_set, decision))
+    refine = None if refined_bounder is None else (lambda: state_set_of(refined_bounder))
+    state_set, (inconsistent, method), decision = safety_filter.refined_step(*state_set_of(bounder), u_nominal, refine)
+    fault = decision.fault | jnp.where(inconsistent, FAULT_INCONSISTENT_STATE_SET, 0).astype(decision.fault.dtype)
+    return state_set, dataclasses.replace(decision, fault=fault, bound_method=method)

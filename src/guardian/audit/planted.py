@@ -21,10 +21,15 @@ VALUE_SHIFT = 0.05  # "value_shifted_up": the filter's V + this (units of V)
 class ShrunkStateSetFilter(GuardianFilter):
     """A planted bug: GUARDIAN acting on X̄ shrunk to half its width about its centre."""
 
-    def step(self, state_set: Box, u_nominal: jax.Array):
-        quarter = 0.25 * state_set.width
-        return super().step(Box.tree_unflatten(None, (state_set.center - quarter, state_set.center + quarter)),
-                            u_nominal)
+    def refined_step(self, state_set: Box, aux, u_nominal: jax.Array, refine=None) -> tuple:
+        """Returns GuardianFilter.refined_step on the shrunk sets, with the sets as given (not shrunk)."""
+        def shrunk(given: Box, given_aux) -> tuple:
+            quarter = 0.25 * given.width
+            return Box.tree_unflatten(None, (given.center - quarter, given.center + quarter)), (given, given_aux)
+
+        shrunk_refine = None if refine is None else (lambda: shrunk(*refine()))
+        _, (given, aux), decision = super().refined_step(*shrunk(state_set, aux), u_nominal, shrunk_refine)
+        return given, aux, decision
 
 
 def plant_bug(safety_filter: GuardianFilter, bug: str) -> GuardianFilter:

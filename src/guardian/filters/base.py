@@ -89,6 +89,21 @@ class SafetyFilter:
         """Returns the filter's Decision for this step."""
         raise NotImplementedError
 
+    def refined_step(self, state_set: Box, aux, u_nominal: jax.Array, refine=None) -> tuple:
+        """Returns (X̄, aux, Decision): the Decision on `state_set` (with `aux`, any pytree, passed
+        through), or, where that Decision intervenes and `refine` is given, the Decision on the set of
+        refine() -> (a tighter X̄', its aux'), computed only on those steps (under vmap: on all).
+        The anytime refinement policy of `guardian.bounds.bounded_decision`."""
+        decision = self.step(state_set, u_nominal)
+        if refine is None:
+            return state_set, aux, decision
+
+        def refined():
+            tighter, tighter_aux = refine()
+            return tighter, tighter_aux, self.step(tighter, u_nominal)
+
+        return jax.lax.cond(jnp.any(decision.intervened), refined, lambda: (state_set, aux, decision))
+
 
 @dataclass(frozen=True)
 class PassThrough(SafetyFilter):

@@ -120,6 +120,13 @@ class GuardianFilter(SafetyFilter):
         u_nominal has m elements (a scalar for m = 1); the Decision's controls have its shape.
         A u_nominal with any non-finite element is never passed (FAULT_INVALID_NOMINAL).
         """
+        return self.refined_step(state_set, (), u_nominal)[2]
+
+    def refined_step(self, state_set: Box, aux, u_nominal: jax.Array, refine=None) -> tuple:
+        """Returns (X̄, aux, Decision) as `SafetyFilter.refined_step`: `step` on `state_set`, except that
+        where Φ(X̄, u_nominal) < 0 and `refine` is given, the step is decided on refine() = (X̄', aux')
+        alone (u_nominal passed if Φ(X̄', u_nominal) >= 0, else u* searched over X̄'). The refinement
+        and the u* search sit in the one branch a passing step never runs."""
         if state_set.lower.shape != (self.system.state_dim,):
             raise ValueError(f"state_set must have {self.system.state_dim} dimensions, "
                              f"got a box of shape {state_set.lower.shape}")
@@ -129,32 +136,43 @@ class GuardianFilter(SafetyFilter):
             raise ValueError(f"GuardianFilter.step: u_nominal must have {m} element(s), got shape {jnp.shape(u_nominal)}")
         control_shape = jnp.shape(u_nominal)
         u_nominal = self.system.as_control(jnp.asarray(u_nominal, dtype=jnp.float32))
-        valid = state_set.is_valid()
-        lower = jnp.where(valid, state_set.lower, grid_box.lower).astype(jnp.float32)
-        upper = jnp.where(valid, state_set.upper, grid_box.upper).astype(jnp.float32)
-        state_set = Box.tree_unflatten(None, (lower, upper))
-        on_grid = grid_box.contains_box(state_set)
         nominal_ok = jnp.all(jnp.isfinite(u_nominal))
         u_nom = self.system.clip_control(jnp.where(nominal_ok, u_nominal, 0.0))
-        phi_nominal = jnp.where(nominal_ok, self.phi(state_set, u_nom), -jnp.inf)
-        intervene = ~(phi_nominal >= 0)
-
         not_checked = jnp.int32(ASSUMPTION_NOT_CHECKED)
 
-        def intervention():  # the u* search runs only on steps that need it (outside vmap)
-            hull = self.value_fn.safe_hull(state_set).clip_to(grid_box)
-            u_star = self.safe_control(hull, u_nom, ~on_grid).astype(jnp.float32)
+        def assess(given: Box, given_aux) -> tuple:
+            """Returns (X̄ as given, X̄ with an invalid box replaced by the grid, valid, Φ(X̄, u_nominal), aux)."""
+            valid = given.is_valid()
+            usable = Box.tree_unflatten(None, (jnp.where(valid, given.lower, grid_box.lower).astype(jnp.float32),
+                                               jnp.where(valid, given.upper, grid_box.upper).astype(jnp.float32)))
+            return given, usable, valid, jnp.where(nominal_ok, self.phi(usable, u_nom), -jnp.inf), given_aux
+
+        def passing(assessed) -> tuple:
+            return assessed, u_nom, assessed[3], not_checked, jnp.asarray(False)
+
+        def intervening(assessed) -> tuple:  # the u* search over the safe hull of X̄
+            usable = assessed[1]
+            hull = self.value_fn.safe_hull(usable).clip_to(grid_box)
+            u_star = self.safe_control(hull, u_nom, ~grid_box.contains_box(usable)).astype(jnp.float32)
             held = not_checked if self.assumptions is None else \
                 jnp.where(self.assumptions.assumption_2(hull), ASSUMPTION_HELD, ASSUMPTION_FAILED)
-            return u_star, self.phi(state_set, u_star), jnp.int32(held)
+            return assessed, u_star, self.phi(usable, u_star), jnp.int32(held), jnp.asarray(True)
 
-        applied, phi_applied, assumption_2 = jax.lax.cond(
-            intervene, intervention, lambda: (u_nom, phi_nominal, not_checked))
+        def intervention():  # runs only on steps that would intervene (outside vmap)
+            if refine is None:
+                return intervening(first)
+            tighter = assess(*refine())
+            return jax.lax.cond(tighter[3] >= 0, lambda: passing(tighter), lambda: intervening(tighter))
+
+        first = assess(state_set, aux)
+        assessed, applied, phi_applied, assumption_2, intervened = jax.lax.cond(
+            ~(first[3] >= 0), intervention, lambda: passing(first))
+        given, usable, valid, phi_nominal, aux = assessed
         fault = (jnp.where(valid, FAULT_NONE, FAULT_INVALID_STATE_SET)
-                 | jnp.where(on_grid | ~intervene, FAULT_NONE, FAULT_OFF_GRID)
+                 | jnp.where(grid_box.contains_box(usable) | ~intervened, FAULT_NONE, FAULT_OFF_GRID)
                  | jnp.where(nominal_ok, FAULT_NONE, FAULT_INVALID_NOMINAL)).astype(jnp.int32)
-        return Decision(applied.reshape(control_shape), u_nominal.reshape(control_shape), phi_nominal,
-                        phi_applied, intervene, fault, assumption_2)
+        return given, aux, Decision(applied.reshape(control_shape), u_nominal.reshape(control_shape), phi_nominal,
+                                    phi_applied, intervened, fault, assumption_2)
 
 
 @dataclass(frozen=True, eq=False)
