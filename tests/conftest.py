@@ -57,3 +57,16 @@ def ray_executor(isolated_cache):
     yield ExecutorConfig(kind="ray", retries=2)
     ray.shutdown()
     mp.undo()
+
+
+# The longest test files (measured: 60-120 s each on 2 cores), scheduled first. Files stay whole on one
+# xdist worker (--dist loadfile) and are handed out in collection order, so a long file collected
+# last (alphabetically, test_verify_tight.py) kept one worker busy alone for up to two minutes.
+LONGEST_FIRST = ("test_verify_tight.py", "test_audit.py", "test_scenario_landmarks.py", "test_filters_vector_controls.py",
+                 "test_verify_graphs.py", "test_refinement.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Moves the files of LONGEST_FIRST to the front of the run, in that order (a stable sort)."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

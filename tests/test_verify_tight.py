@@ -171,11 +171,11 @@ def test_output_bounds_refuses_an_unknown_method():
 
 
 def test_bounder_with_a_tight_method_jits_vmaps_and_nests_in_crown():
-    net = _taxinet_shaped(6)
+    net = _mlp(jax.random.PRNGKey(6), [12, 16, 8, 2], "relu")  # bab on TinyTaxiNet's shape: the convergence test
     crown = CrownBounder(net, jnp.array([0.5, 1.0]))
     tight = crown.with_method("bab", rounds=2, batch=4)
     assert tight.method == "bab" and dict(tight.budget) == {"rounds": 2, "batch": 4}
-    observations = jax.random.uniform(jax.random.PRNGKey(7), (3, 128))
+    observations = jax.random.uniform(jax.random.PRNGKey(7), (3, 12))
     wide = jax.vmap(lambda y: crown.bounds(y, 0.02))(observations)
     narrow = jax.jit(jax.vmap(lambda y: tight.bounds(y, 0.02)))(observations)
     for i in range(3):
