@@ -59,7 +59,7 @@ def ray_executor(isolated_cache):
     mp.undo()
 
 
-# The longest test files (measured: 60-120 s each on 2 cores), scheduled first. Files stay whole on one
+# The longest test files (measured: 45-120 s each on 2 cores), scheduled first. Files stay whole on one
 # xdist worker (--dist loadfile) and are handed out in collection order, so a long file collected
 # last (alphabetically, test_verify_tight.py) kept one worker busy alone for up to two minutes.
 LONGEST_FIRST = ("test_verify_tight.py", "test_audit.py", "test_scenario_landmarks.py", "test_filters_vector_controls.py",

@@ -1,5 +1,5 @@
 """CROWN and IBP on graphs: sound on every ONNX test model (samples and PGD), CROWN's chain result on chains,
-max pooling's relaxation valid, and the tight methods refusing what they cannot bound."""
+max pooling's relaxation valid, α-CROWN on graphs within CROWN and sound, and bab and the MILP refusing graphs."""
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +17,7 @@ from guardian.verify import CrownBounder, crown_bounds, ibp_bounds, output_bound
 from guardian.verify.graph_crown import graph_crown_bounds
 from guardian.verify.relaxations import max_pool_relaxation
 from onnx_models import MODELS
-from test_verify_soundness import LAYER_ORDERS, _check, _cnn, _mlp
+from test_verify_soundness import LAYER_ORDERS, _check, _cnn, _mlp, _pgd_extremes
 
 
 def _load(tmp_path, name, seed):
@@ -108,11 +108,15 @@ def _pad_pool_chain(key):
                    (1, 4, 4))
 
 
-def _tight_within_crown_and_sound(net, methods):
+def _tight_within_crown_and_sound(net, methods) -> dict:
+    """Asserts each method's box lies within CROWN's and holds the outputs at 512 samples and PGD's points
+    of a box of radius 0.05; returns the sum of each box's widths over CROWN's, by method."""
     center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
     box = Box(center - 0.05, center + 0.05)
     crown = jax.jit(crown_bounds)(net, box)
-    outputs = np.asarray(forward_flat(net, box.sample(jax.random.PRNGKey(9), 512)))
+    points = jnp.concatenate([box.sample(jax.random.PRNGKey(9), 512), _pgd_extremes(net, box, jax.random.PRNGKey(10))])
+    outputs = np.asarray(forward_flat(net, points))
+    ratios = {}
     for method in methods:
         bound = (lambda b: output_bounds(net, b, method)) if method == "milp" else jax.jit(
             lambda b, method=method: output_bounds(net, b, method))
@@ -120,16 +124,22 @@ def _tight_within_crown_and_sound(net, methods):
         assert np.all(np.asarray(tight.lower) >= np.asarray(crown.lower) - 1e-4), method
         assert np.all(np.asarray(tight.upper) <= np.asarray(crown.upper) + 1e-4), method
         assert np.all(outputs >= np.asarray(tight.lower) - 1e-4) and np.all(outputs <= np.asarray(tight.upper) + 1e-4)
+        ratios[method] = float(jnp.sum(tight.width) / jnp.sum(crown.width))
+    return ratios
 
 
-def test_alpha_crown_on_pooling_chains_and_tight_methods_refuse_graphs(tmp_path):
+def test_alpha_crown_on_pooling_chains_and_graphs_and_bab_and_milp_refuse_graphs(tmp_path):
     _tight_within_crown_and_sound(_pad_pool_chain(jax.random.PRNGKey(6)), ("alpha-crown",))
     _tight_within_crown_and_sound(_load(tmp_path, "weight_first_matmul", 0), ("alpha-crown",))
+    # graph α-CROWN: a skip connection, max pooling, and branches joined by Concat and Sub (LeakyRelu)
+    ratios = {name: _tight_within_crown_and_sound(_load(tmp_path, name, 0), ("alpha-crown",))["alpha-crown"]
+              for name in ("residual_cnn", "max_pool_cnn", "branches_and_joins")}
+    assert ratios["residual_cnn"] < 0.95  # 0.905 measured: the optimized slopes tighten CROWN's output pass
     for name, what in (("residual_cnn", "a graph"), ("max_pool_cnn", "MaxPool2d")):
         net = _load(tmp_path, name, 0)
         flat = Box(-jnp.ones(net.input_size), jnp.ones(net.input_size))
-        for method in ("alpha-crown", "bab", "milp"):
-            with pytest.raises(ValueError, match=f"needs a chain of linear layers.*{what}.*'crown' and 'ibp'"):
+        for method in ("bab", "milp"):
+            with pytest.raises(ValueError, match=f"needs a chain of linear layers.*{what}.*'ibp', 'crown' and 'alpha-crown'"):
                 output_bounds(net, flat, method)
 
 
@@ -152,3 +162,7 @@ def test_bounder_on_a_residual_network_jits_and_vmaps(tmp_path):
     np.testing.assert_allclose(boxes.lower[2], single.lower, rtol=1e-5, atol=1e-5)
     estimates = jax.vmap(bounder.estimate)(observations)
     assert np.all(np.asarray(boxes.lower) <= np.asarray(estimates)) and np.all(np.asarray(estimates) <= np.asarray(boxes.upper))
+    tight = jax.jit(jax.vmap(bounder.with_method("alpha-crown").bounds, in_axes=(0, None)))(observations, 0.02)
+    assert np.all(np.asarray(tight.lower) >= np.asarray(boxes.lower) - 1e-5)  # graph α-CROWN jits, vmaps, within CROWN
+    assert np.all(np.asarray(tight.upper) <= np.asarray(boxes.upper) + 1e-5)
+    assert np.all(np.asarray(tight.lower) <= np.asarray(estimates)) and np.all(np.asarray(estimates) <= np.asarray(tight.upper))

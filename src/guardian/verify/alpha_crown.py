@@ -7,17 +7,25 @@ steps (optax) on the bound; the best bound seen per objective is kept and inters
 box, so the result is never looser than CROWN. The intermediate bounds are CROWN's (fixed): only
 the output bounds are optimized. Other activations keep CROWN's relaxation.
 
-Jit-able and vmappable like `crown_bounds`; the number of iterations is static.
+Any `Network` graph: chains use the lowered dense form (`affine_chain`); other graphs (skip
+connections, joins, max pooling) optimize the slopes of graph CROWN's output pass
+(`graph_crown._backward`, one slope per bound row and neuron of every ReLU-type layer; max pooling
+keeps CROWN's relaxation). Jit-able and vmappable like `crown_bounds`; the number of iterations is static.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
 import optax
 
 from guardian.sets import Box
-from guardian.verify.affine_chain import AffineChain, Backward, backward, initial_slopes, lower_network, objective_rows, rows_to_box
+from guardian.verify.affine_chain import (RELU_TYPES, AffineChain, Backward, backward, initial_slopes, lower_network,
+                                          negative_slope, objective_rows, relaxation, rows_to_box)
+from guardian.verify.graph_crown import _backward, graph_relaxations, is_layer_chain
+from guardian.verify.relaxations import RELAXATIONS, halves
 
 ITERATIONS, LEARNING_RATE = 20, 0.2
 DECAY = 0.1  # the step size falls from learning_rate to DECAY × learning_rate over the iterations
@@ -68,9 +76,51 @@ def optimize_slopes(chain: AffineChain, objective, pre_lower, pre_upper, slopes,
 
 def alpha_crown_bounds(net, box: Box, iterations: int = ITERATIONS, learning_rate: float = LEARNING_RATE) -> Box:
     """Returns the α-CROWN box of the flattened outputs (m,) over the flattened input box (n,), within CROWN's box."""
+    if not is_layer_chain(net):
+        return graph_alpha_crown_bounds(net, box, iterations, learning_rate)
     chain = lower_network(net, box)
     size = chain.crown.lower.shape[0]
     objective = objective_rows(size)
     result, _, _ = optimize_slopes(chain, objective, chain.pre_lower, chain.pre_upper,
                                    initial_slopes(chain, 2 * size), iterations, learning_rate)
     return rows_to_box(result.bound, size).intersect(chain.crown)
+
+
+def graph_alpha_crown_bounds(net, box: Box, iterations: int = ITERATIONS, learning_rate: float = LEARNING_RATE) -> Box:
+    """Returns the α-CROWN box of any graph's flattened outputs (m,): graph CROWN's output pass with the
+    lower slopes α (2, m, *node shape) of each ReLU-type layer's unstable neurons optimized by projected
+    Adam (the intermediate bounds CROWN's), the best bound per row kept; CROWN's box where nothing improves."""
+    center, radius, shapes, relaxed, layer_bounds = graph_relaxations(net, box)
+    out = len(net.layers)
+    rows = (2, math.prod(shapes[out]))
+    relus = [i for i in relaxed if isinstance(net.layers[i], RELU_TYPES)]
+
+    def with_slopes(i, alpha):  # the slopes per row; the intercepts are CROWN's (a ReLU's lower line has none)
+        slope_mean, slope_gap, _, _ = halves(relaxation(net.layers[i], *layer_bounds[i], alpha), 0.0)
+        return None, (slope_mean, slope_gap) + relaxed[i][1][2:]
+
+    def bounds(alphas):
+        alpha_relaxed = {**relaxed, **{i: with_slopes(i, a) for i, a in zip(relus, alphas)}}
+        lower, upper = _backward(net, shapes, alpha_relaxed, out, center, radius)
+        return lower.reshape(-1), upper.reshape(-1)
+
+    def loss(alphas):
+        lower, upper = bounds(alphas)
+        return jnp.sum(upper) - jnp.sum(lower), (lower, upper)
+
+    def step(_, state):
+        alphas, opt_state, best_lower, best_upper = state
+        grads, (lower, upper) = jax.grad(loss, has_aux=True)(alphas)
+        updates, opt_state = optimizer.update(grads, opt_state)
+        alphas = tuple(jnp.clip(a, negative_slope(net.layers[i]), 1.0)
+                       for a, i in zip(optax.apply_updates(alphas, updates), relus))
+        return alphas, opt_state, jnp.maximum(best_lower, lower), jnp.minimum(best_upper, upper)
+
+    optimizer = optax.adam(optax.exponential_decay(learning_rate, iterations, DECAY))
+    start = tuple(jnp.broadcast_to(RELAXATIONS[type(net.layers[i])](net.layers[i], *layer_bounds[i])[0],
+                                   rows + layer_bounds[i][0].shape) for i in relus)  # CROWN's slopes: CROWN's bounds
+    crown_lower, crown_upper = bounds(start)
+    alphas, _, best_lower, best_upper = jax.lax.fori_loop(0, iterations, step,
+                                                          (start, optimizer.init(start), crown_lower, crown_upper))
+    lower, upper = bounds(alphas)
+    return Box.tree_unflatten(None, (jnp.maximum(best_lower, lower), jnp.minimum(best_upper, upper)))

@@ -148,7 +148,7 @@ def prepared_layers(net: Network, box: Box):
         raise ValueError(f"this method needs a chain of linear layers and elementwise activations, got "
                          f"{'a graph (skip connections or joins)' if not net.is_chain else ''}"
                          f"{' and ' if kinds and not net.is_chain else ''}{', '.join(kinds)}; "
-                         f"'crown' and 'ibp' bound any guardian.nn network")
+                         f"'ibp', 'crown' and 'alpha-crown' bound any guardian.nn network")
     lower, upper = input_bounds(net, box)
     layers, lower, upper = _strip_input_clips(net.layers, lower, upper)
     layers = _fold_normalizations(layers)

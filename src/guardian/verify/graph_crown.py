@@ -92,12 +92,14 @@ def _backward(net: Network, shapes, relaxed: dict, start: int, center, radius):
     return const[0].reshape(shapes[start]), const[1].reshape(shapes[start])
 
 
-def graph_crown_bounds(net: Network, box: Box) -> Box:
-    """Returns the CROWN box of the flattened outputs (m,) of any `net` over the flattened input box (n,); jit-able."""
+def graph_relaxations(net: Network, box: Box) -> tuple:
+    """Returns (center, radius, shapes, relaxed, input_bounds): CROWN's relaxation (`_relax`) of every
+    activation and max pooling of any `net` over the flat input `box`, by layer index, and the bounds
+    (lower, upper) of each such layer's input node from which it was made."""
     lower, upper = input_bounds(net, box)
     shapes = net.node_shapes
+    relaxed, node_bounds, layer_bounds = {}, {}, {}
     center, radius = 0.5 * (upper + lower), 0.5 * (upper - lower)
-    relaxed, node_bounds = {}, {}
     for i, layer in enumerate(net.layers):
         if isinstance(layer, LinearLayer):
             continue
@@ -114,6 +116,13 @@ def graph_crown_bounds(net: Network, box: Box) -> Box:
             else:
                 pre_lower, pre_upper = _backward(net, shapes, relaxed, source, center, radius)
             node_bounds[source] = (pre_lower, pre_upper)
+        layer_bounds[i] = node_bounds[source]
         relaxed[i] = _relax(layer, *node_bounds[source])
+    return center, radius, shapes, relaxed, layer_bounds
+
+
+def graph_crown_bounds(net: Network, box: Box) -> Box:
+    """Returns the CROWN box of the flattened outputs (m,) of any `net` over the flattened input box (n,); jit-able."""
+    center, radius, shapes, relaxed, _ = graph_relaxations(net, box)
     out_lower, out_upper = _backward(net, shapes, relaxed, len(net.layers), center, radius)
     return Box.tree_unflatten(None, (out_lower.reshape(-1), out_upper.reshape(-1)))

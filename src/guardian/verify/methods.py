@@ -4,13 +4,13 @@
 | --- | --- | --- | --- |
 | "ibp" | `ibp` | interval bounds, layer by layer | yes (loosest, fastest) |
 | "crown" | `crown` | backward linear bounds (the paper's) | yes (the default) |
-| "alpha-crown" | `alpha_crown` | CROWN with optimized ReLU slopes, within CROWN's box | yes |
+| "alpha-crown" | `alpha_crown` | CROWN with optimized ReLU slopes, within CROWN's box (graphs too) | yes |
 | "bab" | `bab` | branch-and-bound over ReLU splits: anytime, exact with enough budget | yes, with a small budget |
 | "milp" | `milp` | the exact range by a mixed-integer program (HiGHS) | no: offline reference, not jit-able |
 
 All return a Box of the flattened outputs over the flattened input box and are sound; the budget
 keywords are those of the method's function (`iterations`, `rounds`, `batch`, `time_limit`, ...).
-"ibp" and "crown" bound any `Network` graph; "alpha-crown", "bab" and "milp" work on chains of
+"ibp", "crown" and "alpha-crown" bound any `Network` graph; "bab" and "milp" work on chains of
 linear layers and elementwise activations and raise ValueError for other graphs (skip connections,
 joins, max pooling).
 """
