@@ -1,11 +1,13 @@
-"""Latency and throughput of jitted CROWN: `python benchmarks/bench_verify.py [out.json] [--async-dispatch]`.
+"""Latency and throughput of jitted CROWN (and α-CROWN on the graphs): `python benchmarks/bench_verify.py [out.json] [--async-dispatch]`.
 
 Measures the median latency of one jitted CROWN call (network weights closed over, as in
 `CrownBounder`) for the 12-input 2x256 ReLU MLP and TinyTaxiNet (chains: CROWN's fast path),
 and for two graphs built here on a 1x16x16 image (random weights, seed 0): a residual CNN (a
 stride-2 conv stem, one residual block, global average pooling) and a pooling CNN (conv, max
 pool, conv, average pool); and the throughput of a vmapped batch of boxes (1,000; 100 for the
-CNNs, whose backward passes carry 256 x 1,024 coefficients per box); writes the numbers and machine info as JSON
+CNNs, whose backward passes carry 256 x 1,024 coefficients per box); for the two graphs also α-CROWN
+(graph CROWN's output pass with optimized ReLU slopes) and its mean width against CROWN's on the same
+boxes; writes the numbers and machine info as JSON
 (default benchmarks/out/verify.json). JAX runs with synchronous CPU dispatch, as the `guardian`
 command does (`guardian.runtime.use_synchronous_dispatch`); `--async-dispatch` keeps JAX's default.
 """
@@ -26,7 +28,7 @@ import guardian.nn as gnn
 from guardian.runtime import use_synchronous_dispatch
 from guardian.scenarios.common import call_times
 from guardian.sets import Box
-from guardian.verify import crown_bounds
+from guardian.verify import output_bounds
 
 REFERENCE = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "nnv"
 NETWORKS = {"relu_mlp_12x256": "relu_mlp_12x256_0.onnx", "tiny_taxinet": "tiny_taxinet.onnx"}
@@ -57,17 +59,21 @@ def pooling_cnn(key) -> gnn.Network:
     return gnn.Network(layers, (1, 16, 16))
 
 
-def bench_network(net: gnn.Network, batch: int = BATCH) -> dict:
-    """Returns single-call latency (us) and batched throughput (boxes/s) of jitted CROWN for `net`."""
+def bench_network(net: gnn.Network, batch: int = BATCH, method: str = "crown") -> dict:
+    """Returns single-call latency (us), batched throughput (boxes/s) and the mean output width over the
+    batch's boxes of jitted `method` (`guardian.verify.output_bounds`) for `net`."""
     def bounds(lower, upper):
-        box = crown_bounds(net, Box.tree_unflatten(None, (lower, upper)))
+        box = output_bounds(net, Box.tree_unflatten(None, (lower, upper)), method)
         return box.lower, box.upper
 
     single, batched = jax.jit(bounds), jax.jit(jax.vmap(bounds))
     centers = jax.random.uniform(jax.random.PRNGKey(0), (batch, net.input_size), jnp.float32)
     times = call_times(single, centers[0] - EPS, centers[0] + EPS, repeats=SINGLE_CALLS, warmup=10)
     batch_times = call_times(batched, centers - EPS, centers + EPS, repeats=BATCH_CALLS, warmup=10)
+    lower, upper = batched(centers - EPS, centers + EPS)
     return {
+        "method": method,
+        "mean_width": float(jnp.mean(upper - lower)),
         "single_call_median_us": float(np.median(times) * 1e6),
         "single_call_p10_us": float(np.percentile(times, 10) * 1e6),
         "single_call_p90_us": float(np.percentile(times, 90) * 1e6),
@@ -87,6 +93,8 @@ def main(argv: list[str]) -> None:
     results = {name: bench_network(gnn.load(REFERENCE / file)) for name, file in NETWORKS.items()}
     for name, build in (("residual_cnn_16x16", residual_cnn), ("pooling_cnn_16x16", pooling_cnn)):
         results[name] = bench_network(build(jax.random.PRNGKey(0)), CNN_BATCH)
+        tight = bench_network(build(jax.random.PRNGKey(0)), CNN_BATCH, "alpha-crown")
+        results[f"{name}_alpha_crown"] = {**tight, "width_over_crown": tight["mean_width"] / results[name]["mean_width"]}
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     report = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
