@@ -141,19 +141,21 @@ class GuardianFilter(SafetyFilter):
         not_checked = jnp.int32(ASSUMPTION_NOT_CHECKED)
 
         def assess(given: Box, given_aux) -> tuple:
-            """Returns (X̄ as given, X̄ with an invalid box replaced by the grid, valid, Φ(X̄, u_nominal), aux)."""
+            """Returns (X̄ as given, X̄ with an invalid box replaced by the grid, valid, on the grid,
+            Φ(X̄, u_nominal), aux)."""
             valid = given.is_valid()
             usable = Box.tree_unflatten(None, (jnp.where(valid, given.lower, grid_box.lower).astype(jnp.float32),
                                                jnp.where(valid, given.upper, grid_box.upper).astype(jnp.float32)))
-            return given, usable, valid, jnp.where(nominal_ok, self.phi(usable, u_nom), -jnp.inf), given_aux
+            phi = jnp.where(nominal_ok, self.phi(usable, u_nom), -jnp.inf)
+            return given, usable, valid, grid_box.contains_box(usable), phi, given_aux
 
         def passing(assessed) -> tuple:
-            return assessed, u_nom, assessed[3], not_checked, jnp.asarray(False)
+            return assessed, u_nom, assessed[4], not_checked, jnp.asarray(False)
 
         def intervening(assessed) -> tuple:  # the u* search over the safe hull of X̄
-            usable = assessed[1]
+            _, usable, _, on_grid, _, _ = assessed
             hull = self.value_fn.safe_hull(usable).clip_to(grid_box)
-            u_star = self.safe_control(hull, u_nom, ~grid_box.contains_box(usable)).astype(jnp.float32)
+            u_star = self.safe_control(hull, u_nom, ~on_grid).astype(jnp.float32)
             held = not_checked if self.assumptions is None else \
                 jnp.where(self.assumptions.assumption_2(hull), ASSUMPTION_HELD, ASSUMPTION_FAILED)
             return assessed, u_star, self.phi(usable, u_star), jnp.int32(held), jnp.asarray(True)
@@ -162,14 +164,14 @@ class GuardianFilter(SafetyFilter):
             if refine is None:
                 return intervening(first)
             tighter = assess(*refine())
-            return jax.lax.cond(tighter[3] >= 0, lambda: passing(tighter), lambda: intervening(tighter))
+            return jax.lax.cond(tighter[4] >= 0, lambda: passing(tighter), lambda: intervening(tighter))
 
         first = assess(state_set, aux)
         assessed, applied, phi_applied, assumption_2, intervened = jax.lax.cond(
-            ~(first[3] >= 0), intervention, lambda: passing(first))
-        given, usable, valid, phi_nominal, aux = assessed
+            ~(first[4] >= 0), intervention, lambda: passing(first))
+        given, _, valid, on_grid, phi_nominal, aux = assessed
         fault = (jnp.where(valid, FAULT_NONE, FAULT_INVALID_STATE_SET)
-                 | jnp.where(grid_box.contains_box(usable) | ~intervened, FAULT_NONE, FAULT_OFF_GRID)
+                 | jnp.where(on_grid | ~intervened, FAULT_NONE, FAULT_OFF_GRID)
                  | jnp.where(nominal_ok, FAULT_NONE, FAULT_INVALID_NOMINAL)).astype(jnp.int32)
         return given, aux, Decision(applied.reshape(control_shape), u_nominal.reshape(control_shape), phi_nominal,
                                     phi_applied, intervened, fault, assumption_2)
