@@ -38,7 +38,7 @@ ASSUMPTION_HELD = 1
 
 
 # Decision.bound_method: index into BOUND_METHODS of the method that produced the step's X̄ (-1: not recorded)
-BOUND_METHODS = ("point", "exact", "ibp", "crown", "alpha-crown", "bab")
+BOUND_METHODS = ("point", "exact", "ibp", "crown", "alpha-crown", "bab", "forward", "camera-model")
 BOUND_METHOD_NOT_RECORDED = -1
 
 

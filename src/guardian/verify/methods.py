@@ -6,11 +6,12 @@
 | "crown" | `crown` | backward linear bounds (the paper's) | yes (the default) |
 | "alpha-crown" | `alpha_crown` | CROWN with optimized ReLU slopes, within CROWN's box (graphs too) | yes |
 | "bab" | `bab` | branch-and-bound over ReLU splits: anytime, exact with enough budget | yes, with a small budget |
+| "forward" | `forward` | forward-mode linear bounds, hull over `splits` pieces per input dimension | yes, for few inputs |
 | "milp" | `milp` | the exact range by a mixed-integer program (HiGHS) | no: offline reference, not jit-able |
 
 All return a Box of the flattened outputs over the flattened input box and are sound; the budget
 keywords are those of the method's function (`iterations`, `rounds`, `batch`, `time_limit`, ...).
-"ibp", "crown" and "alpha-crown" bound any `Network` graph; "bab" and "milp" work on chains of
+"ibp", "crown", "alpha-crown" and "forward" bound any `Network` graph; "bab" and "milp" work on chains of
 linear layers and elementwise activations and raise ValueError for other graphs (skip connections,
 joins, max pooling).
 """
@@ -21,12 +22,13 @@ from guardian.sets import Box
 from guardian.verify.alpha_crown import alpha_crown_bounds
 from guardian.verify.bab import bab_bounds
 from guardian.verify.crown import crown_bounds
+from guardian.verify.forward import forward_bounds
 from guardian.verify.ibp import ibp_bounds
 from guardian.verify.milp import milp_bounds
 
 METHODS = {"ibp": ibp_bounds, "crown": crown_bounds, "alpha-crown": alpha_crown_bounds, "bab": bab_bounds,
-           "milp": milp_bounds}
-JITTABLE_METHODS = ("ibp", "crown", "alpha-crown", "bab")
+           "forward": forward_bounds, "milp": milp_bounds}
+JITTABLE_METHODS = ("ibp", "crown", "alpha-crown", "bab", "forward")
 
 
 def output_bounds(net, box: Box, method: str = "crown", **budget) -> Box:
