@@ -180,3 +180,21 @@ def from_numpy_config(config: dict, arrays: dict[str, np.ndarray]) -> Layer:
         raise ValueError(f"unknown layer type {config.get('type')!r}")
     static = {name: config[name] for name in cls.static_fields if name in config}
     return cls(**{name: arrays[name] for name in cls.array_fields}, **static)
+
+
+def compose(*networks: Network) -> Network:
+    """Returns the network x -> networks[-1](... networks[0](x)): one graph, each network's output
+    reshaped to the next one's input shape where they differ (sizes must match)."""
+    layers, inputs, shape = [], [], networks[0].input_shape
+    for net in networks:
+        if shape != net.input_shape:
+            if math.prod(shape) != net.input_size:
+                raise ValueError(f"compose: an output of shape {shape} cannot feed an input of shape {net.input_shape}")
+            layers.append(Reshape(net.input_shape))
+            inputs.append((len(layers) - 1,))
+        start = len(layers)  # this network's node 0 is node `start` of the composed graph
+        layers.extend(net.layers)
+        inputs.extend(tuple(start + j for j in sources) for sources in net.inputs)
+        shape = net.output_shape
+    chain = tuple(inputs) == chain_inputs(len(layers))
+    return Network(tuple(layers), networks[0].input_shape, None if chain else tuple(inputs))
