@@ -192,3 +192,36 @@ def test_the_config_files_are_the_profiles_they_name():
     hash(authors)  # an AuditSpec holds it: it must hash (lists become tuples)
     drawn = load_config(taxinet, str(folder / "taxinet_global_error.toml"))
     assert drawn.error_model == "global" and drawn.miss_probability == 1e-4
+
+
+@pytest.mark.parametrize("attack", ["pgd", "random"])
+def test_the_camera_model_state_set_holds_the_true_state_at_every_step_of_attacked_runs(shared_dir, attack):
+    """The runway with the generator as the camera and X̄ from its cell table (a coarse one here): under PGD at
+    ε (or a random ±ε attack), x ∈ X̄ at every step, with no calibrated error and no δ."""
+    import jax
+    import jax.numpy as jnp
+
+    from guardian.attacks import ConstantBias
+
+    models = shared_dir / "models"
+    config = dataclasses.replace(QUICK, camera="gan", models_dir=str(models), error_model="camera-model",
+                                 camera_model_cells=(44, 60), camera_model_noise_splits=4, num_steps=20)
+    value_fn, _ = taxinet.build_value_function(config)
+    observe, estimator, calibration = taxinet.make_camera(config)
+    bounder, record, miss_probability = taxinet.state_bounder(config, estimator, calibration)
+    assert miss_probability == 0.0 and record["sound"] and record["table"]["cells"] == [44, 60]
+    filters = taxinet.make_filters(config, value_fn)
+    loop = taxinet.make_loop(config, filters["guardian"], observe, bounder)
+    if attack == "random":
+        signs = jnp.sign(jax.random.normal(jax.random.PRNGKey(3), (estimator.input_size,)))
+        loop = dataclasses.replace(loop, attack=ConstantBias(config.eps * signs))
+    trajectory = jax.jit(loop.rollout, static_argnums=2)(taxinet.initial_state(config), jax.random.PRNGKey(1),
+                                                          config.num_steps)
+    states = np.asarray(trajectory.states)[:-1, 1:] * np.array([1.0, 1.0])
+    lower, upper = np.asarray(trajectory.state_sets.lower), np.asarray(trajectory.state_sets.upper)
+    gap = np.abs(np.asarray(trajectory.perturbed_observations) - np.asarray(trajectory.observations)).max()
+    assert gap <= config.eps + 1e-6
+    assert not np.isnan(lower).any()
+    assert np.all((states >= lower) & (states <= upper)), np.nonzero(~((states >= lower) & (states <= upper)).all(1))
+    with pytest.raises(ValueError, match="camera 'gan'"):
+        taxinet.state_bounder(dataclasses.replace(config, camera="render"), estimator, calibration)

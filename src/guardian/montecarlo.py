@@ -51,7 +51,8 @@ class MonteCarloResult:
         """Returns the JSON-able headline numbers."""
         return {"num_rollouts": self.num_rollouts, "departures": self.departures,
                 "rejected_starts": self.rejected_starts,
-                "min_margin": float(np.min(self.min_constraint)), "wall_time_s": self.wall_time_s,
+                "min_margin": float(np.min(self.min_constraint)) if self.min_constraint.size else None,
+                "wall_time_s": self.wall_time_s,
                 "compile_time_s": self.compile_time_s, "num_devices": self.num_devices}
 
 
@@ -77,6 +78,9 @@ def _replay(system, controls, lower, upper, key, num_rollouts, num_paths, value_
     `sharding` (None: one device) splits the rollout axis of the states and disturbances."""
     shard = constrain(sharding)
     first = Box.tree_unflatten(None, (lower[0], upper[0]))
+    if value_fn is not None:  # Ω* lies on V's grid: an unbounded X̄_0 is sampled where it meets the grid
+        grid = value_fn.grid
+        first = first.clip_to(Box(jnp.asarray(grid.lower, jnp.float32), jnp.asarray(grid.upper, jnp.float32)))
     key_init, key_dist = jax.random.split(key)
     x0, accepted = _initial_states(first, key_init, num_rollouts, value_fn, oversample)
     x0, accepted = shard(jnp.where(accepted[:, None], x0, x0[0])), shard(accepted)

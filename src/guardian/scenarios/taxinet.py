@@ -40,8 +40,9 @@ from guardian.scenarios.common import (add_bound_arguments, bound_options, refin
                                       write_run_files)
 from guardian.scenarios.taxinet_report import plot, state_sets_along, trajectory_metrics
 from guardian.error_model import BandedBounder, ErrorBands, run_guarantee
+from guardian.sensors.cell_bounder import camera_model_guarantee
 from guardian.scenarios import taxinet_errors
-from guardian.scenarios.taxinet_camera import HeadingInRadians, error_draw_function, make_camera
+from guardian.scenarios.taxinet_camera import HeadingInRadians, camera_model_bounder, error_draw_function, make_camera
 from guardian.scenarios.taxinet_control import ATTACKS, attack_reach, make_attack, make_nominal
 from guardian.sim import ClosedLoop
 from guardian.systems.taxi import plant_disturbance_box, plant_step, taxi_system
@@ -88,6 +89,11 @@ class TaxinetConfig:
     # draw of `error_samples` images at `miss_probability`; "bands" — one bound per band of the true
     # heading (`heading_bands`, deg), each at `miss_probability`
     error_model: str = "held-out"
+    # "camera-model" (camera "gan" only): X̄ from the generator's cell table, no error term (guardian.sensors.cell_bounder)
+    camera_model_cells: tuple[int, int] = (88, 120)  # cells over the generator's ±11 m × ±30°: 0.25 m × 0.5°
+    camera_model_noise_splits: int = 16  # latent pieces per dimension of each cell's bound
+    camera_model_block: int = 4  # cells per dimension of the online test's first level
+    camera_model_max_blocks: int = 32  # first-level blocks whose cells are tested one by one
     error_region: str = "runway"  # calibrate on |p_y| <= 10 m ("runway") or on its states in Ω* ("safe-set")
     miss_probability: float = 1e-4  # δ per observation of the "global" and "bands" models
     heading_bands: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
@@ -173,8 +179,20 @@ def bounder_of(config: TaxinetConfig, estimator: nn.Network, bands: ErrorBands) 
 
 
 def make_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict, value_fn=None) -> HeadingInRadians:
-    """Returns `bounder_of` the config's error model."""
-    return bounder_of(config, estimator, error_model(config, estimator, calibration, value_fn)[0])
+    """Returns the state bounder of the config's error model (`state_bounder` without its record)."""
+    return state_bounder(config, estimator, calibration, value_fn)[0]
+
+
+def state_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict, value_fn=None) -> tuple:
+    """Returns (bounder, estimator_error record, δ per step): the camera model's, or `bounder_of` the error model."""
+    if config.error_model == "camera-model":
+        bounder, record = camera_model_bounder(config, estimator)
+        return bounder, record, 0.0
+    bands, source = error_model(config, estimator, calibration, value_fn)
+    record = {"source": source, "sound": source != "set by hand", "model": config.error_model,
+              "region": config.error_region, "error_m_deg": bands.errors.max(0).tolist(), "bands": bands.as_dict(),
+              "estimator_calibration": calibration}
+    return bounder_of(config, estimator, bands), record, bands.miss_probability
 
 
 def make_refined_bounder(config: TaxinetConfig, bounder: "HeadingInRadians") -> "HeadingInRadians | None":
@@ -203,8 +221,7 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     value_fn, cached = build_value_function(config, cache_dir)
     value_time = time.perf_counter() - start
     observe, estimator, calibration = make_camera(config)
-    bands, error_source = error_model(config, estimator, calibration, value_fn)
-    bounder = bounder_of(config, estimator, bands)
+    bounder, error_record, miss_probability = state_bounder(config, estimator, calibration, value_fn)
     refined_bounder = make_refined_bounder(config, bounder)
     assumptions = assumption_maps(make_system(config), value_fn)
     filters = make_filters(config, value_fn, assumptions)
@@ -223,11 +240,9 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
         "scenario": "taxinet",
         "camera": config.camera,
         "eps": config.eps,
-        "estimator_error": {"source": error_source, "sound": error_source != "set by hand",
-                            "model": config.error_model, "region": config.error_region,
-                            "error_m_deg": bands.errors.max(0).tolist(), "bands": bands.as_dict(),
-                            "estimator_calibration": calibration},
-        "guarantee": run_guarantee(bands.miss_probability, config.num_steps),
+        "estimator_error": error_record,
+        "guarantee": camera_model_guarantee(error_record["premises"], failed_premises(per_filter["guardian"]))
+        if config.error_model == "camera-model" else run_guarantee(miss_probability, config.num_steps),
         "filters": per_filter,
         "attack_reach": attack_reach(config, observe, estimator) if config.report_attack_reach else None,
         "value_function": {"cached": cached, "hash": value_fn.hash, "seconds": value_time,
@@ -241,6 +256,17 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     plot(config, runs, out / "trajectories.png")
     write_run_files(out, dataclasses.asdict(config), metrics)
     return metrics
+
+
+def failed_premises(guardian_metrics: dict) -> list[str]:
+    """Returns the premises of Theorem 1 that GUARDIAN's run shows failed: Assumption 2 at an intervention, faults."""
+    failed, assumption = [], guardian_metrics["assumption_2"]
+    if assumption["held"] < assumption["interventions_checked"]:
+        failed.append(f"Assumption 2 failed at {assumption['interventions_checked'] - assumption['held']} of "
+                      f"{assumption['interventions_checked']} interventions")
+    if guardian_metrics["faults"]:
+        failed.append(f"{guardian_metrics['faults']} steps with a fault")
+    return failed
 
 
 SWEEP_STARTS = ((-8.0, 0.0), (0.0, 0.0), (5.0, 0.0), (8.0, 0.0), (-5.0, -10.0), (-5.0, 10.0))  # (p_y m, θ deg)
@@ -296,7 +322,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--initial-cross-track", type=float, default=None, help="p_y(0) in m")
     parser.add_argument("--initial-heading", type=float, default=None, help="θ(0) in degrees")
     parser.add_argument("--error-model", choices=list(taxinet_errors.ERROR_MODELS), default=None,
-                        help="X̄'s error bound: the estimator's held-out maximum, or a drawn one at --miss-probability")
+                        help="X̄'s error bound: the estimator's held-out maximum, or a drawn one at --miss-probability, or (gan) the camera model's cell table")
     parser.add_argument("--error-region", choices=list(taxinet_errors.ERROR_REGIONS), default=None)
     parser.add_argument("--miss-probability", type=float, default=None, help="δ per observation of a drawn model")
     parser.add_argument("--rollouts", type=int, default=None, help="Monte Carlo rollouts")

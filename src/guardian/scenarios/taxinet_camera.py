@@ -17,7 +17,10 @@ from guardian import nn
 from guardian.error_model import BandedBounder
 from guardian.scenarios import taxinet_errors
 from guardian.scenarios.taxinet_train import DATA_DIR, TrainingConfig
+from guardian.sensors.cell_bounder import CellBounder
+from guardian.sensors.cell_table import cached_cell_table
 from guardian.sensors.runway_camera import CameraConfig, GanCamera, observe as render_observe
+from guardian.sensors.sensor_model import SensorModel
 from guardian.sets import Box
 
 if TYPE_CHECKING:
@@ -114,3 +117,36 @@ def error_draw_function(config: TaxinetConfig, estimator: nn.Network):
         return lambda num, seed: gan_samples(config, generator, estimator, jax.random.PRNGKey(seed), num,
                                              config.gan_calibration_heading)
     return lambda num, seed: taxinet_errors.error_draw(num, seed, config.estimator)
+
+
+def generator_sensor_model(config: TaxinetConfig, generator: nn.Network) -> SensorModel:
+    """Returns the published generator as a SensorModel: z in ±gan_latent_bound, s = [p_y (m), θ (deg)] over the
+    generator's own input clip (±11 m, ±30°, so states beyond it observe as its boundary), pixels in [0, 1]."""
+    clip = generator.layers[0]
+    lower, upper = np.asarray(clip.lower, float), np.asarray(clip.upper, float)
+    bound = config.gan_latent_bound
+    return SensorModel(generator, (-bound, -bound), (bound, bound), lower[2:], upper[2:], 0.0, 1.0)
+
+
+def camera_model_bounder(config: TaxinetConfig, estimator: nn.Network, cache_dir=None) -> tuple:
+    """Returns (HeadingInRadians(CellBounder), record): X̄ from the generator's cell table (cached), and what it
+    rests on, for metrics.json. Needs --camera gan."""
+    if config.camera != "gan":
+        raise ValueError("error_model 'camera-model' needs camera 'gan' (the camera must be the generator network)")
+    if config.refine_method is not None:
+        raise ValueError("error_model 'camera-model' has no refinement (refine_method must be None)")
+    generator = nn.load(models_dir(config) / GENERATOR_FILE)
+    sensor = generator_sensor_model(config, generator)
+    table, cached = cached_cell_table("taxinet-gan", sensor, None, cache_dir, counts=config.camera_model_cells,
+                                      noise_splits=config.camera_model_noise_splits)
+    bounder = CellBounder(table, estimator, block=config.camera_model_block, max_blocks=config.camera_model_max_blocks)
+    record = {"source": "camera model", "sound": True, "model": "camera-model",
+              "table": {"cells": list(table.counts), "cell_width_m_deg": table.cell_width.tolist(),
+                        "noise_splits": config.camera_model_noise_splits, "cached": cached,
+                        "build_seconds": table.metadata.get("build_seconds"),
+                        "bytes": int(table.observation_lower.nbytes + table.observation_upper.nbytes),
+                        "median_pixel_width": float(np.median(table.observation_upper - table.observation_lower))},
+              "rounding_allowance": bounder.rounding,
+              "premises": ["the camera is the generator (float32 within the rounding allowance of its real value)",
+                           f"the latent z within ±{config.gan_latent_bound}", "the attack within ε (‖ỹ − y‖∞ <= ε)"]}
+    return HeadingInRadians(bounder), record

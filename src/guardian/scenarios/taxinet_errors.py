@@ -40,7 +40,7 @@ from guardian.sensors.runway_camera import CameraConfig, observe_batch
 
 CHUNK = 10_000  # images per cached chunk
 SHIPPED = DATA_DIR / "error_models.json"
-ERROR_MODELS = ("held-out", "global", "bands")
+ERROR_MODELS = ("held-out", "global", "bands", "camera-model")  # camera-model: guardian.scenarios.taxinet_camera
 ERROR_REGIONS = ("runway", "safe-set")
 
 
