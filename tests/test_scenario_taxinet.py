@@ -192,6 +192,8 @@ def test_the_config_files_are_the_profiles_they_name():
     hash(authors)  # an AuditSpec holds it: it must hash (lists become tuples)
     drawn = load_config(taxinet, str(folder / "taxinet_global_error.toml"))
     assert drawn.error_model == "global" and drawn.miss_probability == 1e-4
+    camera_model = load_config(taxinet, str(folder / "taxinet_camera_model.toml"))
+    assert camera_model == dataclasses.replace(taxinet.TaxinetConfig(), camera="gan", error_model="camera-model")
 
 
 @pytest.mark.parametrize("attack", ["pgd", "random"])
@@ -205,7 +207,8 @@ def test_the_camera_model_state_set_holds_the_true_state_at_every_step_of_attack
 
     models = shared_dir / "models"
     config = dataclasses.replace(QUICK, camera="gan", models_dir=str(models), error_model="camera-model",
-                                 camera_model_cells=(44, 60), camera_model_noise_splits=4, num_steps=20)
+                                 camera_model_cells=(44, 60), camera_model_noise_splits=4,
+                                 camera_model_rounds=2, camera_model_batch=2, num_steps=20)
     value_fn, _ = taxinet.build_value_function(config)
     observe, estimator, calibration = taxinet.make_camera(config)
     bounder, record, miss_probability = taxinet.state_bounder(config, estimator, calibration)

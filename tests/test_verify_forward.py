@@ -21,11 +21,13 @@ TOL = 1e-4
 
 @jax.jit
 def _bounds_and_points(net, lower, upper, key):
-    """Returns (forward box, forward box over 3 splits per dim, IBP box, outputs at random, PGD and vertex points)."""
+    """Returns (forward box, over 3 splits per dim, that refined by 6 x 2 bisections, IBP box, outputs at random,
+    PGD and vertex points)."""
     box = Box.tree_unflatten(None, (lower, upper))
     key_sample, key_pgd = jax.random.split(key)
     points = [box.sample(key_sample, 256), _pgd_extremes(net, box, key_pgd), box.vertices()]
-    return (forward_bounds(net, box), forward_bounds(net, box, splits=3), ibp_bounds(net, box),
+    return (forward_bounds(net, box), forward_bounds(net, box, splits=3),
+            forward_bounds(net, box, splits=3, rounds=6, batch=2), ibp_bounds(net, box),
             forward_flat(net, jnp.concatenate(points)))
 
 
@@ -43,9 +45,10 @@ def test_forward_bounds_hold_every_point_and_are_never_looser_than_ibp(inputs, h
     net = _mlp(key, [inputs, *hidden, 3], activation)
     center = jax.random.normal(jax.random.fold_in(key, 1), (inputs,))
     radii = radius * jax.random.uniform(jax.random.fold_in(key, 2), (inputs,), minval=0.2, maxval=1.0)
-    whole, split, ibp, outputs = _bounds_and_points(net, center - radii, center + radii, jax.random.PRNGKey(seed))
+    whole, split, refined, ibp, outputs = _bounds_and_points(net, center - radii, center + radii,
+                                                             jax.random.PRNGKey(seed))
     outputs = np.asarray(outputs)
-    for box in (whole, split):
+    for box in (whole, split, refined):
         assert np.isfinite(np.asarray(box.lower)).all() and np.isfinite(np.asarray(box.upper)).all()
         _assert_holds(box, outputs)
     slack = 1e-5 * (1.0 + np.abs(np.asarray(ibp.upper)).max())
@@ -53,6 +56,8 @@ def test_forward_bounds_hold_every_point_and_are_never_looser_than_ibp(inputs, h
     assert np.all(np.asarray(whole.upper) <= np.asarray(ibp.upper) + slack)
     assert np.all(np.asarray(split.lower) >= np.asarray(whole.lower) - slack)  # pieces' bounds within the whole's
     assert np.all(np.asarray(split.upper) <= np.asarray(whole.upper) + slack)
+    assert np.all(np.asarray(refined.lower) >= np.asarray(split.lower)) and np.all(
+        np.asarray(refined.upper) <= np.asarray(split.upper))  # refining never loosens
 
 
 @pytest.mark.parametrize("name", ["residual_cnn", "max_pool_cnn", "branches_and_joins"])
@@ -74,6 +79,16 @@ def test_splitting_tightens_the_bounds_toward_the_range():
     sampled = float(np.sum(outputs.max(0) - outputs.min(0)))
     assert widths[0] > widths[1] > widths[2] >= sampled - 1e-4
     assert widths[2] < 1.2 * sampled  # 256 pieces: within 20 % of the range on this network
+
+
+def test_refining_the_loosest_pieces_beats_a_uniform_split_of_the_same_budget(shared_dir):
+    generator = nn.load(shared_dir / "models" / "taxinet_gan_generator.nnet")
+    box = Box(jnp.array([-0.8, -0.8, -4.25, 12.0]), jnp.array([0.8, 0.8, -4.0, 12.5]))
+    uniform = jax.jit(lambda b: forward_bounds(generator, b, splits=(16, 16, 1, 1)))(box)  # 256 pieces
+    refined = jax.jit(lambda b: forward_bounds(generator, b, splits=(8, 8, 1, 1), rounds=24, batch=4))(box)  # 256
+    images = np.asarray(forward_flat(generator, box.sample(jax.random.PRNGKey(0), 20_000)))
+    _assert_holds(refined, images)
+    assert float(np.median(np.asarray(refined.width))) < 0.75 * float(np.median(np.asarray(uniform.width)))
 
 
 def test_split_box_tiles_the_box():

@@ -91,7 +91,9 @@ class TaxinetConfig:
     error_model: str = "held-out"
     # "camera-model" (camera "gan" only): X̄ from the generator's cell table, no error term (guardian.sensors.cell_bounder)
     camera_model_cells: tuple[int, int] = (88, 120)  # cells over the generator's ±11 m × ±30°: 0.25 m × 0.5°
-    camera_model_noise_splits: int = 16  # latent pieces per dimension of each cell's bound
+    camera_model_noise_splits: int = 8  # latent pieces per dimension of each cell's bound, then
+    camera_model_rounds: int = 56  # rounds of bisecting the `camera_model_batch` loosest pieces (guardian.verify.forward)
+    camera_model_batch: int = 4
     camera_model_block: int = 4  # cells per dimension of the online test's first level
     camera_model_max_blocks: int = 32  # first-level blocks whose cells are tested one by one
     error_region: str = "runway"  # calibrate on |p_y| <= 10 m ("runway") or on its states in Ω* ("safe-set")

@@ -138,11 +138,13 @@ def camera_model_bounder(config: TaxinetConfig, estimator: nn.Network, cache_dir
     generator = nn.load(models_dir(config) / GENERATOR_FILE)
     sensor = generator_sensor_model(config, generator)
     table, cached = cached_cell_table("taxinet-gan", sensor, None, cache_dir, counts=config.camera_model_cells,
-                                      noise_splits=config.camera_model_noise_splits)
+                                      noise_splits=config.camera_model_noise_splits,
+                                      rounds=config.camera_model_rounds, batch=config.camera_model_batch)
     bounder = CellBounder(table, estimator, block=config.camera_model_block, max_blocks=config.camera_model_max_blocks)
     record = {"source": "camera model", "sound": True, "model": "camera-model",
               "table": {"cells": list(table.counts), "cell_width_m_deg": table.cell_width.tolist(),
-                        "noise_splits": config.camera_model_noise_splits, "cached": cached,
+                        "noise_splits": config.camera_model_noise_splits, "rounds": config.camera_model_rounds,
+                        "batch": config.camera_model_batch, "cached": cached,
                         "build_seconds": table.metadata.get("build_seconds"),
                         "bytes": int(table.observation_lower.nbytes + table.observation_upper.nbytes),
                         "median_pixel_width": float(np.median(table.observation_upper - table.observation_lower))},

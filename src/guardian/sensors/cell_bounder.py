@@ -2,7 +2,7 @@
 
 A state s can have produced the received observation ỹ under an attack of budget ε only if some
 noise z gives a clean observation y = clip(h(z, s)) with ‖y − ỹ‖∞ <= ε. The cell table
-(`guardian.sensors.cell_table`) bounds y over each cell and noise block, [lo, hi], so a cell
+(`guardian.sensors.cell_table`) bounds y over each cell and the noise box, [lo, hi], so a cell
 holding s passes the *observation test*
 
     lo − ε − η <= ỹ <= hi + ε + η   (every entry),
@@ -19,7 +19,7 @@ FAULT_INVALID_STATE_SET and handles by its fallback (the whole grid as X̄).
 The test runs in two levels inside the one jitted step: blocks of `block` cells per state dimension,
 each with the hull of its cells' bounds, are tested first; the cells of up to `max_blocks` passing
 blocks are then tested one by one. Where more blocks pass, X̄ is the hull of the passing blocks (sound,
-coarser). Cost per step: (blocks + max_blocks · block^s) · Z · m comparisons and one CROWN call.
+coarser). Cost per step: (blocks + max_blocks · block^s) · m comparisons, and one CROWN call for the estimate test.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ ESTIMATE_ALLOWANCE = 1e-3  # estimate units: the float32 CROWN box of the estima
 
 def _blocks(table: CellTable, block: int):
     """Returns the two-level layout: (block members (NB, b^s) cell indices, -1 for padding; block bounds of the
-    observation (NB, Z, m) and estimate (NB, Z, n) or None; block state boxes (NB, s) lower, upper)."""
+    observation (NB, m) and estimate (NB, n) or None; block state boxes (NB, s) lower, upper)."""
     counts = np.asarray(table.counts)
     num_blocks = -(-counts // block)
     index = np.arange(table.num_cells).reshape(table.counts)
@@ -55,7 +55,7 @@ def _blocks(table: CellTable, block: int):
     valid = members >= 0
 
     def merge(values, reduce, fill):
-        gathered = np.where(valid[:, :, None, None], values[np.maximum(members, 0)], fill)
+        gathered = np.where(valid[:, :, None], values[np.maximum(members, 0)], fill)
         return reduce(gathered, axis=1)
 
     observation = (merge(table.observation_lower, np.min, np.inf), merge(table.observation_upper, np.max, -np.inf))
@@ -68,13 +68,13 @@ def _blocks(table: CellTable, block: int):
 
 
 def _observation_pass(lower, upper, observation, eps, allowance):
-    """Returns whether some noise block of each entry passes the observation test: (..., Z, m) -> (...,)."""
+    """Returns whether each entry's bounds pass the observation test: (..., m) -> (...,)."""
     excess = jnp.maximum(jnp.max(lower - observation - eps, axis=-1), jnp.max(observation - upper - eps, axis=-1))
     return excess <= allowance
 
 
 def _estimate_pass(lower, upper, box: Box):
-    """Returns, per noise block, whether its estimate bounds (..., Z, n) meet the box: (..., Z)."""
+    """Returns whether each entry's estimate bounds (..., n) meet the box: (...,)."""
     return jnp.all((lower <= box.upper) & (upper >= box.lower), axis=-1)
 
 
@@ -130,10 +130,10 @@ class CellBounder:
             self.estimate_rounding) if table.estimate_lower is not None else None
 
         def passing(observation_bounds, estimate_bounds):
-            ok = _observation_pass(*observation_bounds, y, eps, self.rounding)  # (..., Z)
+            ok = _observation_pass(*observation_bounds, y, eps, self.rounding)
             if estimate_bounds is not None:
                 ok = ok & _estimate_pass(*estimate_bounds, estimate_box)
-            return ok.any(axis=-1)
+            return ok
 
         block_estimate = arrays["block_estimate"]
         block_ok = passing(arrays["block_observation"], block_estimate)  # (NB,)

@@ -2,10 +2,9 @@
 
 The sensor's state domain is cut into a uniform grid of cells; for each cell c, over every state s
 in c and every noise z in the noise box, the table bounds the observation y = clip(h(z, s)) and,
-given an estimator L, the estimate L(y). The noise box is split `noise_splits` times per noise
-dimension and each piece bounded by forward-mode linear bounds (`guardian.verify.forward`); the
-pieces' bounds are merged into `noise_blocks` blocks per noise dimension (1: the hull over the whole
-noise box), so a cell holds (Z, m) observation bounds, Z = prod(noise_blocks).
+given an estimator L, the estimate L(y). Each cell's box (noise box × cell) is bounded by forward-mode
+linear bounds with input splitting (`guardian.verify.forward`): the noise box split `noise_splits`
+times per noise dimension, then `rounds` × `batch` bisections of the pieces that stretch the bounds most.
 
 The bounds hold the network in real arithmetic: they are computed in float64 and rounded outward to
 float32. (The float32 evaluation of the network differs from it by a rounding error the state
@@ -32,13 +31,13 @@ from guardian.nn.network import Clip, Network, compose
 from guardian.progress import progress
 from guardian.sensors.sensor_model import SensorModel
 from guardian.sets import Box
-from guardian.verify.forward import forward_bounds, split_box
+from guardian.verify.forward import forward_bounds
 
 
 @dataclass(frozen=True, eq=False)
 class CellTable:
     """Cells of the grid `counts` over [state_lower, state_upper] (row-major: the last state dimension fastest)
-    with observation bounds (C, Z, m) and, optionally, estimate bounds (C, Z, n) per noise block."""
+    with observation bounds (C, m) and, optionally, estimate bounds (C, n)."""
 
     state_lower: np.ndarray
     state_upper: np.ndarray
@@ -54,7 +53,7 @@ class CellTable:
         object.__setattr__(self, "counts", tuple(int(c) for c in self.counts))
         shape = (self.num_cells,)
         if self.observation_lower.shape[:1] != shape or self.observation_lower.shape != self.observation_upper.shape:
-            raise ValueError(f"CellTable: observation bounds must be ({self.num_cells}, Z, m) alike, got "
+            raise ValueError(f"CellTable: observation bounds must be ({self.num_cells}, m) alike, got "
                              f"{self.observation_lower.shape} and {self.observation_upper.shape}")
         if (self.estimate_lower is None) != (self.estimate_upper is None):
             raise ValueError("CellTable: give both estimate bounds or neither")
@@ -126,37 +125,21 @@ def _per_dimension(value, n: int) -> tuple[int, ...]:
     return values
 
 
-def _block_bounds(net: Network, box: Box, splits, blocks) -> tuple[jax.Array, jax.Array]:
-    """Returns the forward bounds of `net` over `box` (noise dims first) per noise block, each (Z, m): the noise
-    dims split `splits` times, the pieces' bounds merged into `blocks` blocks per noise dim."""
-    noise_dim = len(splits)
-    pieces = split_box(box, tuple(splits) + (1,) * (box.lower.shape[0] - noise_dim))
-    bounds = jax.vmap(lambda piece: forward_bounds(net, piece))(pieces)
-    grouped = []
-    for bound in (bounds.lower, bounds.upper):
-        shape = sum(((b, k // b) for k, b in zip(splits, blocks)), ()) + bound.shape[-1:]
-        grouped.append(bound.reshape(shape))
-    inner = tuple(range(1, 2 * noise_dim, 2))
-    return grouped[0].min(axis=inner).reshape(-1, bounds.lower.shape[-1]), \
-        grouped[1].max(axis=inner).reshape(-1, bounds.upper.shape[-1])
+@partial(jax.jit, static_argnums=(3, 4, 5))
+def _chunk_bounds(net: Network, lower, upper, splits, rounds, batch):
+    """Returns the forward bounds (k, m) of each cell box (k, n) of a chunk (one program per network structure)."""
+    bounds = jax.vmap(lambda lo, hi: forward_bounds(net, Box.tree_unflatten(None, (lo, hi)), splits, rounds, batch))
+    box = bounds(lower, upper)
+    return box.lower, box.upper
 
 
-@partial(jax.jit, static_argnums=(3, 4))
-def _chunk_bounds(net: Network, lower, upper, splits, blocks):
-    """Returns `_block_bounds` of each cell box (k, n) of a chunk: (k, Z, m) each (one program per network structure)."""
-    return jax.vmap(lambda lo, hi: _block_bounds(net, Box.tree_unflatten(None, (lo, hi)), splits, blocks))(lower, upper)
-
-
-def build_cell_table(sensor: SensorModel, counts, noise_splits=16, noise_blocks=1, estimator: Network | None = None,
-                     chunk: int = 16) -> CellTable:
-    """Returns the table of `sensor` on the grid of `counts` cells per state dimension (noise split
-    `noise_splits` per dimension, merged into `noise_blocks`, which must divide it), with the estimate bounds of
-    `estimator` when given. Computed in float64 in chunks of `chunk` cells (one compiled program)."""
+def build_cell_table(sensor: SensorModel, counts, noise_splits=8, rounds: int = 24, batch: int = 4,
+                     estimator: Network | None = None, chunk: int = 16) -> CellTable:
+    """Returns the table of `sensor` on the grid of `counts` cells per state dimension (each cell's box bounded
+    over `noise_splits` pieces per noise dimension refined by `rounds` × `batch` bisections), with the estimate
+    bounds of `estimator` when given. Computed in float64 in chunks of `chunk` cells (one compiled program)."""
     counts = _per_dimension(counts, sensor.state_dim)
-    splits = _per_dimension(noise_splits, sensor.noise_dim)
-    blocks = _per_dimension(noise_blocks, sensor.noise_dim)
-    if any(k % b for k, b in zip(splits, blocks)):
-        raise ValueError(f"build_cell_table: noise_blocks {blocks} must divide noise_splits {splits}")
+    splits = _per_dimension(noise_splits, sensor.noise_dim) + (1,) * sensor.state_dim
     start = time.perf_counter()
     state_lower, state_upper = np.asarray(sensor.state_lower), np.asarray(sensor.state_upper)
     edges = [np.linspace(lo, hi, c + 1) for lo, hi, c in zip(state_lower, state_upper, counts)]
@@ -166,8 +149,7 @@ def build_cell_table(sensor: SensorModel, counts, noise_splits=16, noise_blocks=
     num = len(index)
     padded = -(-num // chunk) * chunk
     with jax.enable_x64(True):
-        observe_net = _as_float64(sensor.network)
-        networks = [observe_net]
+        networks = [_as_float64(sensor.network)]
         if estimator is not None:
             clip = Clip(-np.inf if sensor.observation_lower is None else sensor.observation_lower,
                         np.inf if sensor.observation_upper is None else sensor.observation_upper)
@@ -181,18 +163,17 @@ def build_cell_table(sensor: SensorModel, counts, noise_splits=16, noise_blocks=
         for first in progress(range(0, padded, chunk), "cell table", total=padded // chunk):
             lo, hi = jnp.asarray(lower[first:first + chunk]), jnp.asarray(upper[first:first + chunk])
             for net, (lows, highs) in zip(networks, results):
-                low, high = _chunk_bounds(net, lo, hi, splits, blocks)
+                low, high = _chunk_bounds(net, lo, hi, splits, rounds, batch)
                 lows.append(np.asarray(low, np.float64))
                 highs.append(np.asarray(high, np.float64))
     bounds = [(np.concatenate(lows)[:num], np.concatenate(highs)[:num]) for lows, highs in results]
     observation_low, observation_high = bounds[0]
-    if sensor.observation_lower is not None or sensor.observation_upper is not None:
-        limits = (-np.inf if sensor.observation_lower is None else sensor.observation_lower,
-                  np.inf if sensor.observation_upper is None else sensor.observation_upper)
-        observation_low, observation_high = np.clip(observation_low, *limits), np.clip(observation_high, *limits)
+    limits = (-np.inf if sensor.observation_lower is None else sensor.observation_lower,
+              np.inf if sensor.observation_upper is None else sensor.observation_upper)
+    observation_low, observation_high = np.clip(observation_low, *limits), np.clip(observation_high, *limits)
     estimate = bounds[1] if estimator is not None else (None, None)
-    metadata = {"counts": list(counts), "noise_splits": list(splits), "noise_blocks": list(blocks),
-                "noise_lower": list(sensor.noise_lower), "noise_upper": list(sensor.noise_upper),
+    metadata = {"counts": list(counts), "noise_splits": list(splits[:sensor.noise_dim]), "rounds": rounds,
+                "batch": batch, "noise_lower": list(sensor.noise_lower), "noise_upper": list(sensor.noise_upper),
                 "build_seconds": time.perf_counter() - start}
     return CellTable(state_lower, state_upper, counts, _round_down(observation_low), _round_up(observation_high),
                      None if estimate[0] is None else _round_down(estimate[0]),

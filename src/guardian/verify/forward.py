@@ -94,6 +94,11 @@ def _input_forms(net: Network, lower, upper):
 def node_bounds(net: Network, lower: jax.Array, upper: jax.Array) -> list:
     """Returns the forward-mode (lower, upper) bounds of every node of `net` (input first) over the input box
     [lower, upper] (shape `net.input_shape`), each the forms' extremes intersected with interval arithmetic."""
+    return _propagate(net, lower, upper)[0]
+
+
+def _propagate(net: Network, lower, upper) -> tuple[list, tuple]:
+    """Returns (every node's bounds, the output's (lower, upper) forms)."""
     center, radius, input_forms, input_box, first = _input_forms(net, lower, upper)
     forms, bounds = [input_forms], [input_box]
     if first:
@@ -113,7 +118,7 @@ def node_bounds(net: Network, lower: jax.Array, upper: jax.Array) -> list:
         _, high = _concretize(out[1], center, radius)
         forms.append(out)
         bounds.append((jnp.maximum(low, interval[0]), jnp.minimum(high, interval[1])))
-    return bounds
+    return bounds, forms[-1]
 
 
 def split_box(box: Box, splits) -> Box:
@@ -131,17 +136,68 @@ def split_box(box: Box, splits) -> Box:
     return Box.tree_unflatten(None, (lower, upper))
 
 
-def forward_bounds(net: Network, box: Box, splits=1) -> Box:
-    """Returns the forward-mode box of the flattened outputs (m,) over the flattened input box (n,): the
-    hull of the bounds over `split_box(box, splits)` (`splits` sub-boxes per input dimension, the budget).
+def _piece_bounds(net: Network, lower: jax.Array, upper: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Returns the forward bounds (k, m) of the flattened outputs over each piece [lower, upper] (k, n), and each
+    input's share of the output spread (k, n): its width times the forms' coefficients on it, summed over outputs."""
+    def one(lo, hi):
+        bounds, (lower_form, upper_form) = _propagate(net, lo.reshape(net.input_shape), hi.reshape(net.input_shape))
+        out_lower, out_upper = bounds[-1]
+        coefficients = (jnp.abs(lower_form[:-1]) + jnp.abs(upper_form[:-1])).reshape(lo.shape[0], -1)
+        return out_lower.reshape(-1), out_upper.reshape(-1), coefficients.sum(1) * (hi - lo)
+    return jax.vmap(one)(lower, upper)
 
-    Jit-able and vmap-able; meant for networks with few inputs (cost ∝ (n + 1) · prod(splits) forward passes).
+
+def _excess(out_lower, out_upper, active):
+    """Returns how far each piece's bounds (P, m) stretch the hull past the hull of the pieces' centres ± the mean
+    width (summed over outputs): the pieces whose looseness sets the hull score highest; inactive ones -inf."""
+    weight = active[:, None]
+    width = jnp.sum(jnp.where(weight, out_upper - out_lower, 0.0), 0) / jnp.maximum(active.sum(), 1)
+    center = 0.5 * (out_lower + out_upper)
+    ref_lower = jnp.min(jnp.where(weight, center - 0.5 * width, jnp.inf), 0)
+    ref_upper = jnp.max(jnp.where(weight, center + 0.5 * width, -jnp.inf), 0)
+    score = jnp.sum(jnp.maximum(ref_lower - out_lower, 0.0) + jnp.maximum(out_upper - ref_upper, 0.0), 1)
+    return jnp.where(active, score + jnp.sum(out_upper - out_lower, 1) * 1e-6, -jnp.inf)
+
+
+def forward_bounds(net: Network, box: Box, splits=1, rounds: int = 0, batch: int = 4) -> Box:
+    """Returns the forward-mode box of the flattened outputs (m,) over the flattened input box (n,): the hull of
+    the bounds over pieces of the box — `split_box(box, splits)` (`splits` per input dimension), then `rounds`
+    times the `batch` pieces whose looseness stretches the hull most bisected along the input with the largest share of
+    their output spread (width times the forms' coefficients); a half keeps within its parent's bounds, so refining
+    never loosens the hull. The budget counts pieces: prod(splits) + 2 · rounds · batch forward passes of n + 1 rows each.
+
+    Jit-able and vmap-able; meant for networks with few inputs.
     """
     lower, upper = input_bounds(net, box)
-    if isinstance(splits, int) and splits == 1:
-        out_lower, out_upper = node_bounds(net, lower, upper)[-1]
-        return Box.tree_unflatten(None, (out_lower.reshape(-1), out_upper.reshape(-1)))
-    pieces = split_box(Box.tree_unflatten(None, (lower.reshape(-1), upper.reshape(-1))), splits)
-    per_piece = jax.vmap(lambda piece: forward_bounds(net, piece))(pieces)
-    return Box.tree_unflatten(None, (per_piece.lower.min(0), per_piece.upper.max(0)))
+    root = Box.tree_unflatten(None, (lower.reshape(-1), upper.reshape(-1)))
+    pieces = split_box(root, splits)
+    start = pieces.lower.shape[0]
+    out_lower, out_upper, share = _piece_bounds(net, pieces.lower, pieces.upper)
+    if rounds:
+        total = start + 2 * rounds * batch
+        grow = lambda a, fill: jnp.concatenate([a, jnp.full((total - start,) + a.shape[1:], fill, a.dtype)])
+        lo, hi = grow(pieces.lower, 0.0), grow(pieces.upper, 0.0)
+        out_lower, out_upper, share = grow(out_lower, jnp.inf), grow(out_upper, -jnp.inf), grow(share, 0.0)
+        active = jnp.arange(total) < start
 
+        def refine(r, state):
+            lo, hi, out_lower, out_upper, share, active = state
+            chosen = jax.lax.top_k(_excess(out_lower, out_upper, active), batch)[1]
+            fresh = start + 2 * r * batch + jnp.arange(2 * batch)
+            piece_lo, piece_hi = lo[chosen], hi[chosen]
+            axis = jax.nn.one_hot(jnp.argmax(share[chosen], 1), lo.shape[1], dtype=bool)
+            middle = 0.5 * (piece_lo + piece_hi)
+            halves_lo = jnp.concatenate([piece_lo, jnp.where(axis, middle, piece_lo)])
+            halves_hi = jnp.concatenate([jnp.where(axis, middle, piece_hi), piece_hi])
+            new_lower, new_upper, new_share = _piece_bounds(net, halves_lo, halves_hi)
+            parent_lower, parent_upper = jnp.tile(out_lower[chosen], (2, 1)), jnp.tile(out_upper[chosen], (2, 1))
+            new_lower, new_upper = jnp.maximum(new_lower, parent_lower), jnp.minimum(new_upper, parent_upper)
+            retired = active.at[chosen].set(False)
+            return (lo.at[fresh].set(halves_lo), hi.at[fresh].set(halves_hi), out_lower.at[fresh].set(new_lower),
+                    out_upper.at[fresh].set(new_upper), share.at[fresh].set(new_share), retired.at[fresh].set(True))
+
+        state = (lo, hi, out_lower, out_upper, share, active)
+        _, _, out_lower, out_upper, _, active = jax.lax.fori_loop(0, rounds, refine, state)
+        out_lower = jnp.where(active[:, None], out_lower, jnp.inf)
+        out_upper = jnp.where(active[:, None], out_upper, -jnp.inf)
+    return Box.tree_unflatten(None, (out_lower.min(0), out_upper.max(0)))

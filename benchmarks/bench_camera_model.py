@@ -1,0 +1,124 @@
+"""The camera-model state bounder on the published generator: `python benchmarks/bench_camera_model.py [out.json]`.
+
+Three measurements, written as JSON (default benchmarks/out/camera_model.json):
+1. `cell_bounds`: the median pixel-interval width of one 0.25 m × 0.5° cell (p_y ∈ [−4.25, −4] m,
+   θ ∈ [12, 12.5]°, z ∈ [−0.8, 0.8]²) by forward mode with a uniform latent split and with the
+   refinement of the loosest pieces, at equal and larger budgets, beside the range of 20,000 samples.
+2. `state_sets`: X̄'s width on a region table (p_y ∈ [−7, −1] m × θ ∈ [5, 20]°, 24 × 30 cells) for
+   each table setting, over 30 random states in [−5.5, −2.5] m × [8, 17]° with random z and a random
+   ±ε attack, at ε = 0, 0.021 and 0.05; misses (x ∉ X̄) are counted.
+3. `latency`: the runway's jitted control step (X̄, then GUARDIAN) by outcome, and the bounder alone, with
+   the camera model's X̄ (the scenario's cached default table) and with CROWN's (TinyTaxiNet, held-out error),
+   median and p99, timed in turn on the same 60 observations of a camera-model run.
+Needs ../shared/models. Part 3 builds the full table if it is not cached (about 20 minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from guardian import nn
+from guardian.runtime import use_synchronous_dispatch
+from guardian.scenarios import taxinet
+from guardian.scenarios.common import call_times, latency_by_outcome
+from guardian.sensors.cell_bounder import CellBounder
+from guardian.sensors.cell_table import build_cell_table
+from guardian.sensors.sensor_model import SensorModel
+from guardian.sets import Box
+from guardian.verify.forward import forward_bounds
+
+MODELS = Path(__file__).resolve().parents[1] / ".." / "shared" / "models"
+CELL = Box(jnp.array([-0.8, -0.8, -4.25, 12.0]), jnp.array([0.8, 0.8, -4.0, 12.5]))
+BUDGETS = {"uniform 16x16 (256 pieces)": ((16, 16, 1, 1), 0, 4), "uniform 32x32 (1024)": ((32, 32, 1, 1), 0, 4),
+           "8x8 + 24 x 4 bisections (256)": ((8, 8, 1, 1), 24, 4), "8x8 + 56 x 4 bisections (512)": ((8, 8, 1, 1), 56, 4)}
+TABLES = {"uniform 16x16": (16, 0), "8x8 + 24 x 4": (8, 24), "8x8 + 56 x 4": (8, 56)}
+
+
+def cell_bounds(generator) -> dict:
+    images = jax.vmap(generator)(CELL.sample(jax.random.PRNGKey(0), 20_000))
+    rows = {"sampled range": float(np.median(np.asarray(images.max(0) - images.min(0))))}
+    for name, (splits, rounds, batch) in BUDGETS.items():
+        bounds = jax.jit(lambda b: forward_bounds(generator, b, splits, rounds, batch))
+        jax.block_until_ready(bounds(CELL))
+        start = time.perf_counter()
+        box = jax.block_until_ready(bounds(CELL))
+        rows[name] = {"median_width": float(np.median(np.asarray(box.width))), "seconds": time.perf_counter() - start}
+    return rows
+
+
+def state_sets(generator, estimator) -> dict:
+    sensor = SensorModel(generator, (-0.8, -0.8), (0.8, 0.8), (-7.0, 5.0), (-1.0, 20.0), 0.0, 1.0)
+    rows = {}
+    for name, (splits, rounds) in TABLES.items():
+        start = time.perf_counter()
+        table = build_cell_table(sensor, (24, 30), noise_splits=splits, rounds=rounds, batch=4)
+        build = time.perf_counter() - start
+        bounds = jax.jit(CellBounder(table, estimator, max_blocks=45).bounds)
+        row = {"build_seconds": build, "median_pixel_width": float(np.median(table.observation_upper -
+                                                                              table.observation_lower))}
+        for eps in (0.0, 0.021, 0.05):
+            key, widths, misses = jax.random.PRNGKey(0), [], 0
+            for _ in range(30):
+                key, k1, k2, k3, k4 = jax.random.split(key, 5)
+                state = jnp.array([jax.random.uniform(k1, minval=-5.5, maxval=-2.5),
+                                   jax.random.uniform(k2, minval=8.0, maxval=17.0)])
+                clean = sensor.observe(state, sensor.sample_noise(k3))
+                attacked = jnp.clip(clean + eps * jnp.sign(jax.random.normal(k4, clean.shape)), 0.0, 1.0)
+                state_set = bounds(attacked, eps)
+                misses += int(not bool(state_set.contains(state)))
+                widths.append(np.asarray(state_set.width))
+            widths = np.array(widths)
+            row[f"eps={eps}"] = {"median_width_m_deg": np.median(widths, 0).tolist(),
+                                 "p90_width_m_deg": np.percentile(widths, 90, 0).tolist(), "misses": misses}
+        rows[name] = row
+    return rows
+
+
+def latency() -> dict:
+    """Returns the control step's median and p99 (ms) by outcome, and the bounder's alone, for the runway loop
+    with the camera model's X̄ and with CROWN's X̄ (the held-out error), timed in turn on the same observations:
+    those GUARDIAN received in a run with the camera model."""
+    config = taxinet.TaxinetConfig(camera="gan", error_model="camera-model", num_steps=60)
+    value_fn, _ = taxinet.build_value_function(config)
+    observe, estimator, calibration = taxinet.make_camera(config)
+    bounders = {"camera-model": taxinet.make_bounder(config, estimator, calibration),
+                "crown": taxinet.make_bounder(dataclasses.replace(config, error_model="held-out"), estimator, calibration)}
+    guardian = taxinet.make_filters(config, value_fn)["guardian"]
+    loops = {name: taxinet.make_loop(config, guardian, observe, bounder) for name, bounder in bounders.items()}
+    run = jax.jit(loops["camera-model"].rollout, static_argnums=2)
+    observations = run(taxinet.initial_state(config), jax.random.PRNGKey(0), config.num_steps).perturbed_observations
+    steps = latency_by_outcome(loops, observations)
+    alone = {name: jax.jit(lambda y, b=bounder: b.bounds(y, config.eps)) for name, bounder in bounders.items()}
+    times = {name: [] for name in alone}
+    for y in observations:
+        for name, bounds in alone.items():
+            times[name].extend(call_times(bounds, y, repeats=10))
+    return {"control_step": steps, "bounder": {name: {"median_ms": float(np.median(t) * 1e3),
+                                                       "p99_ms": float(np.percentile(t, 99) * 1e3)}
+                                                for name, t in times.items()}}
+
+
+def main(out: str = "benchmarks/out/camera_model.json") -> dict:
+    use_synchronous_dispatch()
+    generator = nn.load(MODELS / "taxinet_gan_generator.nnet")
+    estimator = nn.load(MODELS / "TinyTaxiNet.nnet")
+    result = {"machine": {"processor": platform.processor(), "cpus": jax.local_device_count()},
+              "cell_bounds": cell_bounds(generator), "state_sets": state_sets(generator, estimator),
+              "latency": latency()}
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(result, indent=1))
+    print(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
