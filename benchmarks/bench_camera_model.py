@@ -10,6 +10,8 @@ Three measurements, written as JSON (default benchmarks/out/camera_model.json):
 3. `latency`: the runway's jitted control step (X̄, then GUARDIAN) by outcome, and the bounder alone, with
    the camera model's X̄ (the scenario's cached default table) and with CROWN's (TinyTaxiNet, held-out error),
    median and p99, timed in turn on the same 60 observations of a camera-model run.
+4. `float32_deviation`: the largest |G in float32 − G in float64| over 100,000 uniform (z, state) samples,
+   against the state bounder's allowance η.
 Needs ../shared/models. Part 3 builds the full table if it is not cached (about 20 minutes on 2 cores).
 """
 
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import platform
 import sys
 import time
@@ -30,7 +33,7 @@ from guardian import nn
 from guardian.runtime import use_synchronous_dispatch
 from guardian.scenarios import taxinet
 from guardian.scenarios.common import call_times, latency_by_outcome
-from guardian.sensors.cell_bounder import CellBounder
+from guardian.sensors.cell_bounder import ROUNDING_ALLOWANCE, CellBounder
 from guardian.sensors.cell_table import build_cell_table
 from guardian.sensors.sensor_model import SensorModel
 from guardian.sets import Box
@@ -107,16 +110,53 @@ def latency() -> dict:
                                                 for name, t in times.items()}}
 
 
-def main(out: str = "benchmarks/out/camera_model.json") -> dict:
+def float32_deviation(generator) -> dict:
+    key = jax.random.PRNGKey(2)
+    low, high = jnp.array([-0.8, -0.8, -11.0, -30.0]), jnp.array([0.8, 0.8, 11.0, 30.0])
+    inputs = jax.random.uniform(key, (100_000, 4), minval=low, maxval=high)
+    single = np.asarray(jax.jit(jax.vmap(generator))(inputs))
+    with jax.enable_x64(True):
+        wide = jax.tree.map(lambda leaf: jnp.asarray(leaf, jnp.float64), generator)
+        double = np.asarray(jax.jit(jax.vmap(wide))(jnp.asarray(np.asarray(inputs), jnp.float64)))
+    return {"samples": 100_000, "max_abs_deviation": float(np.abs(single - double).max()),
+            "allowance": ROUNDING_ALLOWANCE}
+
+
+def state_set_table(result: dict) -> str:
+    """Returns the markdown table of `state_sets` (and the single cell's width per budget) in docs/taxinet.md."""
+    cell = result["cell_bounds"]
+    lines = ["| latent pieces per cell | one cell's median pixel interval | region table: median pixel interval, build | "
+             "X̄ median (p90) at ε = 0 | at ε = 0.021 | at ε = 0.05 | x ∉ X̄ |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    budgets = {"uniform 16x16": "uniform 16x16 (256 pieces)", "8x8 + 24 x 4": "8x8 + 24 x 4 bisections (256)",
+               "8x8 + 56 x 4": "8x8 + 56 x 4 bisections (512)"}
+    fmt = lambda w: f"{w[0]:.2f} m × {w[1]:.1f}°"
+    for name, row in result["state_sets"].items():
+        cells = [f"{fmt(row[f'eps={e}']['median_width_m_deg'])} ({fmt(row[f'eps={e}']['p90_width_m_deg'])})"
+                 for e in (0.0, 0.021, 0.05)]
+        misses = sum(row[f"eps={e}"]["misses"] for e in (0.0, 0.021, 0.05))
+        lines.append(f"| {budgets[name]} | {cell[budgets[name]]['median_width']:.3f} | "
+                     f"{row['median_pixel_width']:.3f}, {row['build_seconds']:.0f} s | " + " | ".join(cells)
+                     + f" | {misses} of 90 |")
+    return "\n".join(lines) + f"\n\n(The 20,000-sample range of that cell's pixels: {cell['sampled range']:.3f}.)"
+
+
+def main(out: str = "benchmarks/out/camera_model.json", *only: str) -> dict:
+    """Runs every part (or those named in `only`), merging into `out` if it exists."""
     use_synchronous_dispatch()
     generator = nn.load(MODELS / "taxinet_gan_generator.nnet")
     estimator = nn.load(MODELS / "TinyTaxiNet.nnet")
-    result = {"machine": {"processor": platform.processor(), "cpus": jax.local_device_count()},
-              "cell_bounds": cell_bounds(generator), "state_sets": state_sets(generator, estimator),
-              "latency": latency()}
+    parts = {"cell_bounds": lambda: cell_bounds(generator), "state_sets": lambda: state_sets(generator, estimator),
+             "latency": latency, "float32_deviation": lambda: float32_deviation(generator)}
+    result = json.loads(Path(out).read_text()) if only and Path(out).exists() else {}
+    result["machine"] = {"processor": platform.processor(), "cpus": os.cpu_count()}
+    for name, part in parts.items():
+        if not only or name in only:
+            result[name] = part()
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     Path(out).write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1))
+    if "cell_bounds" in result and "state_sets" in result:
+        print(state_set_table(result))
     return result
 
 

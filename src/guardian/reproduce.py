@@ -105,12 +105,28 @@ def _edge_reach(metrics) -> str:
             f"(CROWN); holding the aircraft there needs {-r['operating_point_m']:.1f} m")
 
 
-def _taxinet_config(camera: str):
+def _camera_model_claims() -> tuple[Claim, ...]:
+    def widths(m):
+        width = _filters(m, "guardian")["state_set_width"]
+        return width["cross_track_m"]["median"], width["heading_deg"]["median"]
+    return _taxinet_claims("gan (camera model)") + (
+        Claim("camera model: the true state lies in X̄ at every step (no calibrated error, no δ)",
+              lambda m: (f"{_filters(m, 'guardian')['true_state_outside_state_set_steps']} steps with x ∉ X̄",
+                         _filters(m, "guardian")["true_state_outside_state_set_steps"] == 0)),
+        Claim("camera model: X̄'s median width at most 2 m and 6°",
+              lambda m: (f"{widths(m)[0]} m, {widths(m)[1]}°", float(widths(m)[0]) <= 2.0 and float(widths(m)[1]) <= 6.0)),
+    )
+
+
+def _taxinet_config(camera: str, error_model: str | None = None):
     def make(module, quick):
         config = dataclasses.replace(module.TaxinetConfig(), camera=camera)
+        if error_model is not None:
+            config = dataclasses.replace(config, error_model=error_model)
         if quick:
             config = dataclasses.replace(config, num_rollouts=10_000, grid_cross_track_nodes=57,
-                                         grid_heading_nodes=31, solver_max_iterations=300)
+                                         grid_heading_nodes=31, solver_max_iterations=300,
+                                         camera_model_cells=(44, 60), camera_model_rounds=24)
         return config
     return make
 
@@ -231,6 +247,8 @@ EXPERIMENTS: list[Experiment] = [
                _taxinet_config("render"), _taxinet_claims("render")),
     Experiment("taxinet-gan", "Runway taxiing, the published generator and TinyTaxiNet", "guardian.scenarios.taxinet",
                _taxinet_config("gan"), _taxinet_claims("gan")),
+    Experiment("taxinet-camera-model", "Runway taxiing, the published pair, X̄ from the camera model",
+               "guardian.scenarios.taxinet", _taxinet_config("gan", "camera-model"), _camera_model_claims()),
 ]
 
 

@@ -42,7 +42,8 @@ ESTIMATE_ALLOWANCE = 1e-3  # estimate units: the float32 CROWN box of the estima
 
 def _blocks(table: CellTable, block: int):
     """Returns the two-level layout: (block members (NB, b^s) cell indices, -1 for padding; block bounds of the
-    observation (NB, m) and estimate (NB, n) or None; block state boxes (NB, s) lower, upper)."""
+    observation (NB, m) as center, radius and of the estimate (NB, n) as lower, upper or None; block state boxes
+    (NB, s) lower, upper)."""
     counts = np.asarray(table.counts)
     num_blocks = -(-counts // block)
     index = np.arange(table.num_cells).reshape(table.counts)
@@ -58,7 +59,8 @@ def _blocks(table: CellTable, block: int):
         gathered = np.where(valid[:, :, None], values[np.maximum(members, 0)], fill)
         return reduce(gathered, axis=1)
 
-    observation = (merge(table.observation_lower, np.min, np.inf), merge(table.observation_upper, np.max, -np.inf))
+    observation = _center_radius(merge(table.observation_lower, np.min, np.inf),
+                                 merge(table.observation_upper, np.max, -np.inf))
     estimate = None if table.estimate_lower is None else (merge(table.estimate_lower, np.min, np.inf),
                                                           merge(table.estimate_upper, np.max, -np.inf))
     lower, upper = table.cell_boxes()
@@ -67,10 +69,17 @@ def _blocks(table: CellTable, block: int):
     return members, observation, estimate, boxes
 
 
-def _observation_pass(lower, upper, observation, eps, allowance):
-    """Returns whether each entry's bounds pass the observation test: (..., m) -> (...,)."""
-    excess = jnp.maximum(jnp.max(lower - observation - eps, axis=-1), jnp.max(observation - upper - eps, axis=-1))
-    return excess <= allowance
+def _center_radius(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Returns float32 (center, radius) with [center - radius, center + radius] ⊇ [lower, upper] (radius rounded up)."""
+    center = (0.5 * (lower.astype(np.float64) + upper)).astype(np.float32)
+    radius = np.maximum(upper - center.astype(np.float64), center.astype(np.float64) - lower)
+    rounded = radius.astype(np.float32)
+    return center, np.where(rounded < radius, np.nextafter(rounded, np.float32(np.inf)), rounded)
+
+
+def _observation_pass(center, radius, observation, eps, allowance):
+    """Returns whether each entry's bounds (center, radius (..., m)) pass the observation test: (...,)."""
+    return jnp.max(jnp.abs(observation - center) - radius - eps, axis=-1) <= allowance
 
 
 def _estimate_pass(lower, upper, box: Box):
@@ -107,7 +116,8 @@ class CellBounder:
         members, observation, estimate, boxes = _blocks(self.table, self.block)
         lower, upper = self.table.cell_boxes()
         arrays = {"members": members, "block_observation": observation, "block_estimate": estimate,
-                  "block_boxes": boxes, "cell_boxes": (lower, upper)}
+                  "block_boxes": boxes, "cell_boxes": (lower, upper),
+                  "cell_observation": _center_radius(self.table.observation_lower, self.table.observation_upper)}
         object.__setattr__(self, "_arrays", arrays)
 
     @property
@@ -129,7 +139,7 @@ class CellBounder:
         estimate_box = output_bounds(self.network, ball, self.estimate_method).inflate(
             self.estimate_rounding) if table.estimate_lower is not None else None
 
-        def passing(observation_bounds, estimate_bounds):
+        def passing(observation_bounds, estimate_bounds):  # (center, radius) (..., m); (lower, upper) (..., n)
             ok = _observation_pass(*observation_bounds, y, eps, self.rounding)
             if estimate_bounds is not None:
                 ok = ok & _estimate_pass(*estimate_bounds, estimate_box)
@@ -143,7 +153,7 @@ class CellBounder:
         cells = jnp.maximum(members, 0)
         estimate_bounds = None if table.estimate_lower is None else (jnp.asarray(table.estimate_lower)[cells],
                                                                      jnp.asarray(table.estimate_upper)[cells])
-        cell_ok = passing((jnp.asarray(table.observation_lower)[cells], jnp.asarray(table.observation_upper)[cells]),
+        cell_ok = passing(tuple(jnp.asarray(b)[cells] for b in arrays["cell_observation"]),
                           estimate_bounds) & (members >= 0) & chosen_ok[:, None]
         cell_lower, cell_upper = (jnp.asarray(b)[cells] for b in arrays["cell_boxes"])
         fine = _hull(cell_ok.reshape(-1), cell_lower.reshape(-1, self.state_dim), cell_upper.reshape(-1, self.state_dim))
