@@ -24,7 +24,6 @@ coarser). Cost per step: (blocks + max_blocks · block^s) · m comparisons, and 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -163,10 +162,6 @@ class CellBounder:
         upper = jnp.where(overflow, coarse.upper, fine.upper)
         empty = ~block_ok.any() | fault | (~overflow & ~cell_ok.any())
         return Box.tree_unflatten(None, (jnp.where(empty, jnp.nan, lower), jnp.where(empty, jnp.nan, upper)))
-
-    def with_options(self, **changes) -> "CellBounder":
-        """Returns the bounder with some fields replaced (e.g. `max_blocks`)."""
-        return dataclasses.replace(self, **changes)
 
 
 def _hull(ok, lower, upper) -> Box:

@@ -1,4 +1,4 @@
-"""Forward-mode linear bounds for networks with few inputs, and uniform input splitting.
+"""Forward-mode linear bounds for networks with few inputs, with input splitting and refinement of the loosest pieces.
 
 Every node's value is bounded by two linear functions of the n network inputs over the box,
 
@@ -14,7 +14,9 @@ Max pooling uses CROWN's relaxation of max (`max_pool_relaxation`).
 
 The cost per box is (n + 1) forward passes, so for n <= ~10 inputs it is far cheaper than CROWN's
 backward passes for intermediate bounds; the bounds tighten as the box shrinks, which is what
-splitting the input box buys (`forward_bounds(..., splits=k)`, the hull over k^n sub-boxes).
+splitting the input box buys: `forward_bounds(..., splits=k)` is the hull over k^n sub-boxes, and
+`rounds`/`batch` then bisect the few pieces whose looseness sets the hull (on the runway generator a
+handful of 256 pieces set the bounds of all 128 outputs), along the input that contributes most to their spread.
 
 A leading `Clip` reading only the input (NNet input clipping) is applied to the box itself, exactly.
 """
@@ -91,14 +93,9 @@ def _input_forms(net: Network, lower, upper):
     return center, radius, (form, form), (lower, upper), first
 
 
-def node_bounds(net: Network, lower: jax.Array, upper: jax.Array) -> list:
-    """Returns the forward-mode (lower, upper) bounds of every node of `net` (input first) over the input box
-    [lower, upper] (shape `net.input_shape`), each the forms' extremes intersected with interval arithmetic."""
-    return _propagate(net, lower, upper)[0]
-
-
 def _propagate(net: Network, lower, upper) -> tuple[list, tuple]:
-    """Returns (every node's bounds, the output's (lower, upper) forms)."""
+    """Returns (the (lower, upper) bounds of every node of `net`, input first, each the forms' extremes over the
+    input box [lower, upper] (shape `net.input_shape`) intersected with interval arithmetic; the output's forms)."""
     center, radius, input_forms, input_box, first = _input_forms(net, lower, upper)
     forms, bounds = [input_forms], [input_box]
     if first:
