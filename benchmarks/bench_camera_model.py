@@ -7,17 +7,18 @@ Three measurements, written as JSON (default benchmarks/out/camera_model.json):
 2. `state_sets`: X̄'s width on a region table (p_y ∈ [−7, −1] m × θ ∈ [5, 20]°, 24 × 30 cells) for
    each table setting, over 30 random states in [−5.5, −2.5] m × [8, 17]° with random z and a random
    ±ε attack, at ε = 0, 0.021 and 0.05; misses (x ∉ X̄) are counted.
-3. `latency`: the runway's jitted control step (X̄, then GUARDIAN) by outcome, and the bounder alone, with
-   the camera model's X̄ (the scenario's cached default table) and with CROWN's (TinyTaxiNet, held-out error),
-   median and p99, timed in turn on the same 60 observations of a camera-model run.
+3. `latency`: `guardian bench --only camera-model`'s table (`guardian.bench_camera`): the runway's jitted
+   control step by outcome, and the bounder alone, with the camera model's X̄ and with CROWN's.
 4. `float32_deviation`: the largest |G in float32 − G in float64| over 100,000 uniform (z, state) samples,
    against the state bounder's allowance η.
+5. `table_soundness`: 10⁶ uniform (cell, z) points of the runway's default table: images outside their
+   cell's bounds (the table holds every one if 0).
+`python benchmarks/bench_camera_model.py OUT.json PART ...` runs the named parts only, merging into OUT.json.
 Needs ../shared/models. Part 3 builds the full table if it is not cached (about 20 minutes on 2 cores).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import platform
@@ -29,10 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian import nn
+from guardian import bench_camera, nn
 from guardian.runtime import use_synchronous_dispatch
-from guardian.scenarios import taxinet
-from guardian.scenarios.common import call_times, latency_by_outcome
 from guardian.sensors.cell_bounder import ROUNDING_ALLOWANCE, CellBounder
 from guardian.sensors.cell_table import build_cell_table
 from guardian.sensors.sensor_model import SensorModel
@@ -86,28 +85,27 @@ def state_sets(generator, estimator) -> dict:
     return rows
 
 
-def latency() -> dict:
-    """Returns the control step's median and p99 (ms) by outcome, and the bounder's alone, for the runway loop
-    with the camera model's X̄ and with CROWN's X̄ (the held-out error), timed in turn on the same observations:
-    those GUARDIAN received in a run with the camera model."""
-    config = taxinet.TaxinetConfig(camera="gan", error_model="camera-model", num_steps=60)
-    value_fn, _ = taxinet.build_value_function(config)
-    observe, estimator, calibration = taxinet.make_camera(config)
-    bounders = {"camera-model": taxinet.make_bounder(config, estimator, calibration),
-                "crown": taxinet.make_bounder(dataclasses.replace(config, error_model="held-out"), estimator, calibration)}
-    guardian = taxinet.make_filters(config, value_fn)["guardian"]
-    loops = {name: taxinet.make_loop(config, guardian, observe, bounder) for name, bounder in bounders.items()}
-    run = jax.jit(loops["camera-model"].rollout, static_argnums=2)
-    observations = run(taxinet.initial_state(config), jax.random.PRNGKey(0), config.num_steps).perturbed_observations
-    steps = latency_by_outcome(loops, observations)
-    alone = {name: jax.jit(lambda y, b=bounder: b.bounds(y, config.eps)) for name, bounder in bounders.items()}
-    times = {name: [] for name in alone}
-    for y in observations:
-        for name, bounds in alone.items():
-            times[name].extend(call_times(bounds, y, repeats=10))
-    return {"control_step": steps, "bounder": {name: {"median_ms": float(np.median(t) * 1e3),
-                                                       "p99_ms": float(np.percentile(t, 99) * 1e3)}
-                                                for name, t in times.items()}}
+def table_soundness(generator, num: int = 1_000_000) -> dict:
+    """Returns how many of `num` uniform (cell, z) points of the runway's default table fall outside their cell's
+    pixel bounds (float32 images; cells clipped to the generator's domain)."""
+    from guardian.scenarios import taxinet
+    from guardian.scenarios.taxinet_camera import camera_model_bounder
+
+    config = taxinet.TaxinetConfig(camera="gan", error_model="camera-model")
+    table = camera_model_bounder(config, nn.load(MODELS / "TinyTaxiNet.nnet"))[0].bounder.table
+    lower, upper = table.cell_boxes()
+    lower, upper = np.maximum(lower, table.state_lower), np.minimum(upper, table.state_upper)
+    observe = jax.jit(jax.vmap(lambda z, s: jnp.clip(generator(jnp.concatenate([z, s])), 0.0, 1.0)))
+    outside, key = 0, jax.random.PRNGKey(3)
+    for _ in range(num // 100_000):
+        key, k1, k2, k3 = jax.random.split(key, 4)
+        cells = np.asarray(jax.random.randint(k1, (100_000,), 0, table.num_cells))
+        states = lower[cells] + np.asarray(jax.random.uniform(k2, (100_000, 2))) * (upper - lower)[cells]
+        noise = jax.random.uniform(k3, (100_000, 2), minval=-0.8, maxval=0.8)
+        images = np.asarray(observe(noise, jnp.asarray(states, jnp.float32)))
+        outside += int(np.sum(np.any((images < table.observation_lower[cells]) |
+                                     (images > table.observation_upper[cells]), axis=1)))
+    return {"points": num // 100_000 * 100_000, "cells": table.num_cells, "points_outside": outside}
 
 
 def float32_deviation(generator) -> dict:
@@ -146,7 +144,8 @@ def main(out: str = "benchmarks/out/camera_model.json", *only: str) -> dict:
     generator = nn.load(MODELS / "taxinet_gan_generator.nnet")
     estimator = nn.load(MODELS / "TinyTaxiNet.nnet")
     parts = {"cell_bounds": lambda: cell_bounds(generator), "state_sets": lambda: state_sets(generator, estimator),
-             "latency": latency, "float32_deviation": lambda: float32_deviation(generator)}
+             "latency": bench_camera.run, "float32_deviation": lambda: float32_deviation(generator),
+             "table_soundness": lambda: table_soundness(generator)}
     result = json.loads(Path(out).read_text()) if only and Path(out).exists() else {}
     result["machine"] = {"processor": platform.processor(), "cpus": os.cpu_count()}
     for name, part in parts.items():

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian import bench_controls, bench_landmarks, bench_tight
+from guardian import bench_camera, bench_controls, bench_landmarks, bench_tight
 from guardian.filters import GuardianFilter
 from guardian.filters.sampled import SampledGuardianFilter
 from guardian.reach import Grid, SolverConfig, ValueFunction, solve_continuous, solve_discrete
@@ -378,7 +378,8 @@ def markdown_table(results: dict) -> str:
 
 
 def run(out: Path, quick: bool = False, only: str | None = None) -> dict:
-    """Runs the whole suite (or only its "verification-methods", "control-inputs" or "landmarks-joint" table);
+    """Runs the whole suite (or only its "verification-methods", "control-inputs", "landmarks-joint" or "camera-model"
+    table);
     writes bench.json, scaling.png and performance.md into `out` (<table>.json and .md for a table alone)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -387,6 +388,8 @@ def run(out: Path, quick: bool = False, only: str | None = None) -> dict:
     tables = {"landmarks-joint": (lambda: bench_landmarks.run(out, quick), bench_landmarks.markdown),
               "control-inputs": (lambda: bench_controls.run(repeats), bench_controls.markdown),
               "verification-methods": (lambda: bench_tight.run(num=20 if quick else 100), bench_tight.markdown)}
+    if only == "camera-model":  # named only: it needs the published pair and builds its cell table if not cached
+        tables = {only: (bench_camera.run, bench_camera.markdown)}
     for name, (measure, markdown) in tables.items():
         if only in (None, name):
             key = name.replace("-", "_")
