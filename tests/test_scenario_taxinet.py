@@ -196,7 +196,8 @@ def test_the_config_files_are_the_profiles_they_name():
     assert camera_model == dataclasses.replace(taxinet.TaxinetConfig(), camera="gan", error_model="camera-model")
 
 
-@pytest.mark.parametrize("attack", ["pgd", "random"])
+# the random ±ε attack runs with -m slow; test_sensors_camera_model's hypothesis test covers it on every default run
+@pytest.mark.parametrize("attack", ["pgd", pytest.param("random", marks=pytest.mark.slow)])
 def test_the_camera_model_state_set_holds_the_true_state_at_every_step_of_attacked_runs(shared_dir, attack):
     """The runway with the generator as the camera and X̄ from its cell table (a coarse one here): under PGD at
     ε (or a random ±ε attack), x ∈ X̄ at every step, with no calibrated error and no δ."""

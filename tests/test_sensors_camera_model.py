@@ -158,7 +158,8 @@ def test_an_observation_no_cell_explains_or_nan_is_a_fault():
     system = taxi_system()
     grid = Grid((-14.0, -1.5), (14.0, 1.5), (5, 5))
     value_fn = ValueFunction(grid, jnp.ones((5, 5)))
-    decision = GuardianFilter(system, value_fn, 5, 3).step(jax.jit(bounder.bounds)(impossible, 0.01), jnp.zeros(1))
+    guardian = GuardianFilter(system, value_fn, 5, 3)
+    decision = jax.jit(guardian.step)(jax.jit(bounder.bounds)(impossible, 0.01), jnp.zeros(1))
     assert int(decision.fault) & FAULT_INVALID_STATE_SET
 
 
@@ -166,8 +167,9 @@ def test_the_table_is_cached_by_its_networks_and_settings(tmp_path):
     sensor, estimator = _camera(1), _estimator(1)
     first, cached = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 4), noise_splits=2, rounds=1)
     again, cached_again = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 4), noise_splits=2, rounds=1)
-    other, cached_other = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 4), noise_splits=2, rounds=2)
+    other, cached_other = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 5), noise_splits=2, rounds=1)
     assert (cached, cached_again, cached_other) == (False, True, False)
+    assert other.num_cells == 20
     np.testing.assert_array_equal(first.observation_lower, again.observation_lower)
     np.testing.assert_array_equal(first.estimate_upper, again.estimate_upper)
     assert again.metadata["build_seconds"] > 0
