@@ -125,8 +125,8 @@ def _taxinet_config(camera: str, error_model: str | None = None):
             config = dataclasses.replace(config, error_model=error_model)
         if quick:
             config = dataclasses.replace(config, num_rollouts=10_000, grid_cross_track_nodes=57,
-                                         grid_heading_nodes=31, solver_max_iterations=300,
-                                         camera_model_cells=(44, 60), camera_model_rounds=24)
+                                         grid_heading_nodes=31, solver_max_iterations=300)  # the camera model's
+            # table keeps its size: a coarser one is too loose for X̄ (9.7 m × 34° at 0.5 m × 1° cells, 256 pieces)
         return config
     return make
 

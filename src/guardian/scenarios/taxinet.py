@@ -94,8 +94,8 @@ class TaxinetConfig:
     camera_model_noise_splits: int = 8  # latent pieces per dimension of each cell's bound, then
     camera_model_rounds: int = 56  # rounds of bisecting the `camera_model_batch` loosest pieces (guardian.verify.forward)
     camera_model_batch: int = 4
-    camera_model_block: int = 4  # cells per dimension of the online test's first level
-    camera_model_max_blocks: int = 32  # first-level blocks whose cells are tested one by one
+    camera_model_block: int = 8  # cells per dimension of the online test's first level
+    camera_model_max_blocks: int = 8  # first-level blocks whose cells are tested one by one
     error_region: str = "runway"  # calibrate on |p_y| <= 10 m ("runway") or on its states in Ω* ("safe-set")
     miss_probability: float = 1e-4  # δ per observation of the "global" and "bands" models
     heading_bands: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)

@@ -96,8 +96,8 @@ class CellBounder:
 
     table: CellTable
     network: Network
-    block: int = 4
-    max_blocks: int = 32
+    block: int = 8
+    max_blocks: int = 8
     estimate_method: str = "crown"
     rounding: float = ROUNDING_ALLOWANCE
     estimate_rounding: float = ESTIMATE_ALLOWANCE
