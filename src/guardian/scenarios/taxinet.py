@@ -185,10 +185,12 @@ def make_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict
     return state_bounder(config, estimator, calibration, value_fn)[0]
 
 
-def state_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict, value_fn=None) -> tuple:
-    """Returns (bounder, estimator_error record, δ per step): the camera model's, or `bounder_of` the error model."""
+def state_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict, value_fn=None,
+                  cache_dir=None) -> tuple:
+    """Returns (bounder, estimator_error record, δ per step): the camera model's (its table in the artefact cache
+    `cache_dir`), or `bounder_of` the error model."""
     if config.error_model == "camera-model":
-        bounder, record = camera_model_bounder(config, estimator)
+        bounder, record = camera_model_bounder(config, estimator, cache_dir)
         return bounder, record, 0.0
     bands, source = error_model(config, estimator, calibration, value_fn)
     record = {"source": source, "sound": source != "set by hand", "model": config.error_model,
@@ -223,7 +225,7 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     value_fn, cached = build_value_function(config, cache_dir)
     value_time = time.perf_counter() - start
     observe, estimator, calibration = make_camera(config)
-    bounder, error_record, miss_probability = state_bounder(config, estimator, calibration, value_fn)
+    bounder, error_record, miss_probability = state_bounder(config, estimator, calibration, value_fn, cache_dir)
     refined_bounder = make_refined_bounder(config, bounder)
     assumptions = assumption_maps(make_system(config), value_fn)
     filters = make_filters(config, value_fn, assumptions)
