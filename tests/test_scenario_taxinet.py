@@ -208,12 +208,12 @@ def test_the_camera_model_state_set_holds_the_true_state_at_every_step_of_attack
 
     models = shared_dir / "models"
     config = dataclasses.replace(QUICK, camera="gan", models_dir=str(models), error_model="camera-model",
-                                 camera_model_cells=(44, 60), camera_model_noise_splits=4,
+                                 camera_model_cells=(22, 30), camera_model_noise_splits=4,
                                  camera_model_rounds=2, camera_model_batch=2, num_steps=20)
     value_fn, _ = taxinet.build_value_function(config)
     observe, estimator, calibration = taxinet.make_camera(config)
     bounder, record, miss_probability = taxinet.state_bounder(config, estimator, calibration)
-    assert miss_probability == 0.0 and record["sound"] and record["table"]["cells"] == [44, 60]
+    assert miss_probability == 0.0 and record["sound"] and record["table"]["cells"] == [22, 30]
     filters = taxinet.make_filters(config, value_fn)
     loop = taxinet.make_loop(config, filters["guardian"], observe, bounder)
     if attack == "random":

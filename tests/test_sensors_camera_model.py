@@ -179,7 +179,7 @@ def test_published_generator_cells_hold_a_million_sampled_images(shared_dir):
     generator = nn.load(shared_dir / "models" / "taxinet_gan_generator.nnet")
     estimator = nn.load(shared_dir / "models" / "TinyTaxiNet.nnet")
     sensor = SensorModel(generator, (-0.8, -0.8), (0.8, 0.8), (-4.5, 11.0), (-3.5, 13.0), 0.0, 1.0)
-    table = build_cell_table(sensor, (4, 4), estimator=estimator)
+    table = build_cell_table(sensor, (4, 4), noise_splits=4, rounds=8, estimator=estimator)
     for seed in range(4):  # 4 x 250,000 (cell, z) points
         cells, states, noise = _sample_cells(table, sensor, jax.random.PRNGKey(seed), 250_000)
         _assert_cells_hold(table, sensor, estimator, cells, states, noise)
