@@ -114,7 +114,8 @@ def _camera_model_claims() -> tuple[Claim, ...]:
               lambda m: (f"{_filters(m, 'guardian')['true_state_outside_state_set_steps']} steps with x ∉ X̄",
                          _filters(m, "guardian")["true_state_outside_state_set_steps"] == 0)),
         Claim("camera model: X̄'s median width at most 2 m and 6°",
-              lambda m: (f"{widths(m)[0]} m, {widths(m)[1]}°", float(widths(m)[0]) <= 2.0 and float(widths(m)[1]) <= 6.0)),
+              lambda m: (f"{float(widths(m)[0]):.2f} m, {float(widths(m)[1]):.2f}°",
+                         float(widths(m)[0]) <= 2.0 and float(widths(m)[1]) <= 6.0)),
     )
 
 
