@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from guardian.error_model import BandedBounder, ErrorBands, calibrate_bands, run_guarantee
+from guardian.error_model import BandedBounder, ErrorBands, calibrate_bands
 from guardian.nn.calibrate import (ErrorCalibration, calibrate_error, quantile_for_miss_probability, rank_of_quantile,
                                    samples_for_miss_probability)
 
@@ -114,8 +114,3 @@ def test_banded_bounder_wraps_the_verified_box():
     inner = CrownBounder(net, jnp.zeros(2)).bounds(y, 0.01)
     assert np.allclose(box.lower[0], inner.lower[0] - 1.0) and np.allclose(box.upper[0], inner.upper[0] + 1.0)
     assert bounder.with_method("ibp").method == "ibp" and bounder.network is net
-
-
-def test_run_guarantee_is_the_union_bound_over_the_steps():
-    assert np.isclose(run_guarantee(1e-5, 150)["failure_probability_bound"], 1.5e-3)
-    assert run_guarantee(0.1, 150)["failure_probability_bound"] == 1.0

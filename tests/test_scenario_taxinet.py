@@ -37,7 +37,11 @@ def test_render_camera_quick_run(tmp_path):
     # the held-out maximum of N samples: δ = 2 / (N + 1) per observation, T·δ over the run
     n = metrics["estimator_error"]["estimator_calibration"]["num_samples"]
     assert np.isclose(metrics["guarantee"]["miss_probability_per_step"], 2 / (n + 1))
-    assert np.isclose(metrics["guarantee"]["failure_probability_bound"], QUICK.num_steps * 2 / (n + 1))
+    guarantee = metrics["guarantee"]
+    expected = None if guarantee["failed"] else QUICK.num_steps * 2 / (n + 1)  # no claim where a premise failed
+    assert guarantee["failure_probability_bound"] == pytest.approx(expected)
+    assert {p["name"] for p in guarantee["premises"]} >= {"x₀ ∈ Ω*", "Assumption 2 at every intervention",
+                                                           "no faults", "x_t ∈ X̄_t at every step"}
 
 
 @pytest.mark.slow
@@ -51,7 +55,8 @@ def test_gan_camera_quick_run(tmp_path, shared_dir):
     guardian = check_outputs(tmp_path, metrics)
     assert guardian["runway_departures"] == 0 and guardian["monte_carlo"]["departures"] == 0
     assert metrics["estimator_error"]["source"] == "set by hand" and not metrics["estimator_error"]["sound"]
-    assert metrics["guarantee"]["failure_probability_bound"] == 1.0  # a hand-set error promises nothing
+    # a hand-set error promises nothing: δ = 1, and no bound at all where a premise failed
+    assert metrics["guarantee"]["failure_probability_bound"] == (None if metrics["guarantee"]["failed"] else 1.0)
 
 
 def test_missing_models_dir_is_a_clear_error(tmp_path):
@@ -229,3 +234,29 @@ def test_the_camera_model_state_set_holds_the_true_state_at_every_step_of_attack
     assert np.all((states >= lower) & (states <= upper)), np.nonzero(~((states >= lower) & (states <= upper)).all(1))
     with pytest.raises(ValueError, match="camera 'gan'"):
         taxinet.state_bounder(dataclasses.replace(config, camera="render"), estimator, calibration)
+
+
+class _FlatValue:
+    """A stand-in for V: the same value everywhere, with or without a certificate."""
+
+    def __init__(self, value, certified):
+        self.value, self.metadata = value, {"certificate": {"certified": certified}}
+
+    def interpolate(self, x):
+        return np.float32(self.value)
+
+
+def test_the_runs_guarantee_lists_the_error_models_premises_and_claims_only_when_none_failed():
+    metrics = {"assumption_2": {"held": 4, "interventions_checked": 4}, "faults": 0,
+               "true_state_outside_state_set_steps": 0}
+    camera = dataclasses.replace(QUICK, camera="gan", error_model="camera-model")
+    record = {"premises": ["the camera is the generator", "the latent z within ±0.8"]}
+    held = taxinet.run_guarantee(camera, metrics, _FlatValue(1.0, True), record, 0.0)
+    assert held["failure_probability_bound"] == 0.0 and held["assumed"] == record["premises"]
+    uncertified = taxinet.run_guarantee(camera, metrics, _FlatValue(1.0, False), record, 0.0)
+    assert uncertified["failure_probability_bound"] is None and "V certified" in uncertified["failed"][0]
+    outside = taxinet.run_guarantee(QUICK, metrics, _FlatValue(-1.0, True), {}, 1e-4)
+    assert outside["failure_probability_bound"] is None and outside["failed"][0].startswith("x₀ ∈ Ω*")
+    calibrated = taxinet.run_guarantee(QUICK, metrics, _FlatValue(1.0, True), {}, 1e-4)
+    assert calibrated["failure_probability_bound"] == pytest.approx(QUICK.num_steps * 1e-4)
+    assert calibrated["assumed"] == ["states drawn as in the error model's calibration"]

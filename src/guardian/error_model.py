@@ -131,16 +131,3 @@ class BandedBounder:
         box = self.bounder.bounds(observation, eps)
         return self.bands.state_set(box.lower, box.upper)
 
-
-def run_guarantee(miss_probability: float, steps: int) -> dict:
-    """Returns the run's probabilistic guarantee: Theorem 1 with X̄ ∌ x allowed at rate δ per step.
-
-    By the union bound over the T steps, the true state stays in every X̄_t — and so, under
-    Assumptions 1-2, in the safe set — with probability >= 1 - T·δ, provided each step's (state,
-    sensor noise) is distributed as the calibration draw. The closed loop does not draw its states
-    that way, so this is the calibration's promise, not a property measured on the run.
-    """
-    bound = min(1.0, steps * miss_probability)
-    return {"miss_probability_per_step": miss_probability, "steps": steps, "failure_probability_bound": bound,
-            "statement": f"safe with probability >= 1 - T·δ = {1.0 - bound:.6g} over T = {steps} steps "
-                         f"(δ = {miss_probability:.3g} per observation drawn as in the calibration)"}

@@ -39,8 +39,8 @@ from guardian.reach.assumptions import assumption_maps
 from guardian.scenarios.common import (add_bound_arguments, bound_options, refine_budget, value_function_record,
                                       write_run_files)
 from guardian.scenarios.taxinet_report import plot, state_sets_along, trajectory_metrics
-from guardian.error_model import BandedBounder, ErrorBands, run_guarantee
-from guardian.sensors.cell_bounder import camera_model_guarantee
+from guardian.error_model import BandedBounder, ErrorBands
+from guardian.guarantee import Premise, loop_premises, statement, value_certified
 from guardian.scenarios import taxinet_errors
 from guardian.scenarios.taxinet_camera import HeadingInRadians, camera_model_bounder, error_draw_function, make_camera
 from guardian.scenarios.taxinet_control import ATTACKS, attack_reach, make_attack, make_nominal
@@ -245,8 +245,7 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
         "camera": config.camera,
         "eps": config.eps,
         "estimator_error": error_record,
-        "guarantee": camera_model_guarantee(error_record["premises"], failed_premises(per_filter["guardian"]))
-        if config.error_model == "camera-model" else run_guarantee(miss_probability, config.num_steps),
+        "guarantee": run_guarantee(config, per_filter["guardian"], value_fn, error_record, miss_probability),
         "filters": per_filter,
         "attack_reach": attack_reach(config, observe, estimator) if config.report_attack_reach else None,
         "value_function": {"cached": cached, "hash": value_fn.hash, "seconds": value_time,
@@ -262,15 +261,19 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
     return metrics
 
 
-def failed_premises(guardian_metrics: dict) -> list[str]:
-    """Returns the premises of Theorem 1 that GUARDIAN's run shows failed: Assumption 2 at an intervention, faults."""
-    failed, assumption = [], guardian_metrics["assumption_2"]
-    if assumption["held"] < assumption["interventions_checked"]:
-        failed.append(f"Assumption 2 failed at {assumption['interventions_checked'] - assumption['held']} of "
-                      f"{assumption['interventions_checked']} interventions")
-    if guardian_metrics["faults"]:
-        failed.append(f"{guardian_metrics['faults']} steps with a fault")
-    return failed
+def run_guarantee(config: TaxinetConfig, guardian_metrics: dict, value_fn, error_record: dict,
+                  miss_probability: float) -> dict:
+    """Returns the guarantee of GUARDIAN's run: the loop's premises and the error model's (the camera model's
+    are assumed; a calibrated model's δ is for states drawn as in its calibration), and a probability only
+    where none failed."""
+    initial_value = float(value_fn.interpolate(initial_state(config)[1:]))
+    premises = loop_premises(guardian_metrics, initial_value, value_certified(value_fn))
+    if config.error_model == "camera-model":
+        premises += [Premise(text, None) for text in error_record["premises"]]
+    else:
+        premises.append(Premise("states drawn as in the error model's calibration", None,
+                                f"region {config.error_region}"))
+    return statement(premises, miss_probability, config.num_steps)
 
 
 SWEEP_STARTS = ((-8.0, 0.0), (0.0, 0.0), (5.0, 0.0), (8.0, 0.0), (-5.0, -10.0), (-5.0, 10.0))  # (p_y m, θ deg)

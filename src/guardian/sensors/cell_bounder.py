@@ -169,14 +169,3 @@ def _hull(ok, lower, upper) -> Box:
     return Box.tree_unflatten(None, (jnp.min(jnp.where(ok[:, None], lower, jnp.inf), axis=0),
                                      jnp.max(jnp.where(ok[:, None], upper, -jnp.inf), axis=0)))
 
-
-def camera_model_guarantee(premises: list[str], failed: list[str] = ()) -> dict:
-    """Returns the run's guarantee with a camera-model X̄: no miss probability, only premises; where a premise
-    the run can check failed (`failed`: what, e.g. Assumption 2 at an intervention, a fault), no claim."""
-    record = {"miss_probability_per_step": 0.0, "premises": list(premises), "failed": list(failed)}
-    if failed:
-        return record | {"failure_probability_bound": None,
-                         "statement": "no guarantee for this run: " + "; ".join(failed)}
-    return record | {"failure_probability_bound": 0.0,
-                     "statement": "x ∈ X̄ at every step, and so (Theorem 1, under Assumptions 1-2) safe, whenever "
-                                  + "; ".join(premises) + " — no calibrated error, no δ"}
