@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from guardian import cli
+from guardian.scenarios import registry
 from guardian.scenarios import scalar_cbf
 from guardian.scenarios.scalar_cbf import ScalarCBFConfig
 
@@ -15,7 +15,7 @@ SMALL = ScalarCBFConfig(duration=4.0, switch_time=2.0, grid_nodes=241, rcbfqp_ga
 
 
 def test_cli_finds_the_config_and_parses_panels_and_sweep():
-    assert cli.config_class(scalar_cbf) is ScalarCBFConfig
+    assert registry.config_class(scalar_cbf) is ScalarCBFConfig
     parser = argparse.ArgumentParser()
     scalar_cbf.add_arguments(parser)
     config = scalar_cbf.config_from_args(parser.parse_args(["--eps", "0.1", "0.2"]))

@@ -8,6 +8,7 @@ import types
 import pytest
 
 from guardian import cli, sweep
+from guardian.scenarios import registry
 from guardian.scenarios import scalar
 
 TINY = dataclasses.replace(scalar.ScalarConfig(), duration=1.0, grid_nodes=101)
@@ -33,7 +34,7 @@ def toy_scenario(monkeypatch):
     module = types.ModuleType("toy_scenario")
     module.run = toy_run
     monkeypatch.setitem(sys.modules, "toy_scenario", module)
-    monkeypatch.setitem(cli.SCENARIOS, "toy", "toy_scenario")
+    monkeypatch.setitem(registry.SCENARIOS, "toy", "toy_scenario")
 
 
 def test_sweep_runs_every_point_of_every_variant_in_order(tmp_path, toy_scenario):

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
 import logging
 import sys
@@ -17,54 +16,9 @@ from pathlib import Path
 from guardian.executor import add_executor_arguments, executor_from_args
 from guardian.runtime import use_synchronous_dispatch
 from guardian.scenarios.certification import CERTIFIED_SCENARIOS
-
-SCENARIOS = {
-    "scalar": "guardian.scenarios.scalar",
-    "scalar-cbf": "guardian.scenarios.scalar_cbf",
-    "landmarks": "guardian.scenarios.landmarks",
-    "taxinet": "guardian.scenarios.taxinet",
-}
+from guardian.scenarios.registry import SCENARIOS, load_config, scenario_module
 
 log = logging.getLogger("guardian")
-
-
-def scenario_module(name: str):
-    """Returns the module of scenario `name`; raises SystemExit with the known names if unknown."""
-    if name not in SCENARIOS:
-        raise SystemExit(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
-    return importlib.import_module(SCENARIOS[name])
-
-
-def config_class(module):
-    """Returns the scenario's config dataclass (the module's only dataclass named *Config)."""
-    classes = [v for k, v in vars(module).items()
-               if k.endswith("Config") and dataclasses.is_dataclass(v) and v.__module__ == module.__name__]
-    if len(classes) != 1:
-        raise RuntimeError(f"{module.__name__} must define exactly one *Config dataclass")
-    return classes[0]
-
-
-def load_config(module, path: str | None):
-    """Returns the scenario's config, read from a TOML/JSON/YAML file if `path` is given."""
-    cls = config_class(module)
-    if path is None:
-        return cls()
-    text = Path(path).read_text()
-    if path.endswith(".toml"):
-        import tomllib
-        data = tomllib.loads(text)
-    elif path.endswith((".yaml", ".yml")):
-        import yaml
-        data = yaml.safe_load(text)
-    else:
-        data = json.loads(text)
-    data = data.get("config", data)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - known
-    if unknown:
-        raise SystemExit(f"{path}: unknown settings {sorted(unknown)} for {cls.__name__}; "
-                         f"known: {sorted(known)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # frozen configs hash
 
 
 def _run(args) -> int:

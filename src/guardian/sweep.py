@@ -39,7 +39,7 @@ def flatten(summary: dict, prefix: str = "") -> dict:
 
 def sweep_unit(unit: tuple) -> dict:
     """Runs one point: unit = (scenario, config, out folder, variant label); returns its row."""
-    from guardian.cli import scenario_module
+    from guardian.scenarios.registry import scenario_module
 
     scenario, config, out, variant = unit
     module = scenario_module(scenario)
@@ -152,7 +152,7 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def main(argv=None) -> int:
     """`guardian sweep SCENARIO --eps LIST --out DIR [--vary FIELD=V1,V2]... [scenario options]`."""
-    from guardian.cli import load_config, scenario_module
+    from guardian.scenarios.registry import load_config, scenario_module
 
     parser = argparse.ArgumentParser(prog="guardian sweep", description=__doc__.splitlines()[0])
     parser.add_argument("scenario")

@@ -170,7 +170,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     config = None
     if args.config is not None or args.refine is not None:
-        from guardian.cli import load_config, scenario_module
+        from guardian.scenarios.registry import load_config, scenario_module
 
         config = load_config(scenario_module(args.scenario), args.config)
         if args.refine is not None:

@@ -125,7 +125,8 @@ def landmarks_problem(config=None, cache_dir=None, filter_name: str = "guardian"
                       layout: str = "triangle"):
     """Returns the landmark loop of `layout` (default: the paper's weaker one) around `filter_name`
     ("guardian" or "hj") as an `audit.AuditProblem`, with `planted_bug` planted in each axis filter."""
-    from guardian.audit import AuditProblem, plant_bug
+    from guardian.audit.planted import plant_bug
+    from guardian.audit.problem import AuditProblem
 
     config = scenario.LandmarksConfig() if config is None else config
     value_fns, _ = scenario.build_value_functions(config, cache_dir)

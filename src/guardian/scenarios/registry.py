@@ -1,0 +1,58 @@
+"""The scenario registry and config files: below the CLI, sweeps and audits, which all use them.
+
+Each scenario is a module of `guardian.scenarios` with one config dataclass (named *Config) and
+the functions `add_arguments(parser)`, `config_from_args(args, base)` and `run(config, out, cache_dir)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+from pathlib import Path
+
+SCENARIOS = {
+    "scalar": "guardian.scenarios.scalar",
+    "scalar-cbf": "guardian.scenarios.scalar_cbf",
+    "landmarks": "guardian.scenarios.landmarks",
+    "taxinet": "guardian.scenarios.taxinet",
+}
+
+
+def scenario_module(name: str):
+    """Returns the module of scenario `name`; raises SystemExit with the known names if unknown."""
+    if name not in SCENARIOS:
+        raise SystemExit(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
+    return importlib.import_module(SCENARIOS[name])
+
+
+def config_class(module):
+    """Returns the scenario's config dataclass (the module's only dataclass named *Config)."""
+    classes = [v for k, v in vars(module).items()
+               if k.endswith("Config") and dataclasses.is_dataclass(v) and v.__module__ == module.__name__]
+    if len(classes) != 1:
+        raise RuntimeError(f"{module.__name__} must define exactly one *Config dataclass")
+    return classes[0]
+
+
+def load_config(module, path: str | None):
+    """Returns the scenario's config, read from a TOML/JSON/YAML file if `path` is given."""
+    cls = config_class(module)
+    if path is None:
+        return cls()
+    text = Path(path).read_text()
+    if path.endswith(".toml"):
+        import tomllib
+        data = tomllib.loads(text)
+    elif path.endswith((".yaml", ".yml")):
+        import yaml
+        data = yaml.safe_load(text)
+    else:
+        data = json.loads(text)
+    data = data.get("config", data)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise SystemExit(f"{path}: unknown settings {sorted(unknown)} for {cls.__name__}; "
+                         f"known: {sorted(known)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})  # frozen configs hash
