@@ -16,12 +16,22 @@ from pathlib import Path
 from guardian.executor import add_executor_arguments, executor_from_args
 from guardian.runtime import use_synchronous_dispatch
 from guardian.scenarios.certification import CERTIFIED_SCENARIOS
-from guardian.scenarios.registry import SCENARIOS, load_config, scenario_module
+from guardian.scenarios.registry import SCENARIOS, load_config, scenario_module, scenario_summary
 
 log = logging.getLogger("guardian")
 
 
+def _run_help() -> str:
+    """Returns `guardian run --help`: the usage and every scenario with its one-line summary."""
+    lines = ["usage: guardian run SCENARIO [--out DIR] [--config FILE] [--cache-dir DIR] [scenario options]", "",
+             "scenarios (`guardian run SCENARIO --help` lists a scenario's options):"]
+    return "\n".join(lines + [f"  {name:<12} {scenario_summary(name)}" for name in SCENARIOS])
+
+
 def _run(args) -> int:
+    if args.help or args.scenario is None:
+        print(_run_help())
+        return 0 if args.help else 2
     module = scenario_module(args.scenario)
     parser = argparse.ArgumentParser(prog=f"guardian run {args.scenario}")
     parser.add_argument("--out", default=f"out/{args.scenario}", help="output directory")
@@ -107,6 +117,18 @@ def _certify(args) -> int:
     return 0 if all(r["certified"] for r in results.values()) else 1
 
 
+def _models(args) -> int:
+    from guardian.nn import published
+    folder = Path(args.models_dir) if args.models_dir else published.models_folder(args.cache_dir)
+    if args.check:
+        absent = published.missing(folder)
+        print(f"{folder}: " + ("complete" if not absent else f"missing or altered: {', '.join(absent)}"))
+        return 1 if absent else 0
+    for path in published.fetch(folder, args.source or published.SOURCE):
+        print(f"wrote {path} (SHA-256 checked)")
+    return 0
+
+
 def _audit(args) -> int:
     from guardian import audit
     return audit.main([args.scenario, *args.rest])
@@ -124,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario of the paper", add_help=False)
-    run.add_argument("scenario", help=f"one of: {', '.join(SCENARIOS)}")
+    run.add_argument("-h", "--help", action="store_true", help="list the scenarios")
+    run.add_argument("scenario", nargs="?", help=f"one of: {', '.join(SCENARIOS)}")
     run.add_argument("rest", nargs=argparse.REMAINDER)
     run.set_defaults(handler=_run)
     config = sub.add_parser("config", help="show a scenario's default config")
@@ -166,6 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
                             "scenario with one joint V vs a V per axis (both layouts, HJ and GUARDIAN), or the runway's "
                             "step with X̄ from the camera model vs CROWN's (not in the whole suite)")
     bench.set_defaults(handler=_bench)
+    models = sub.add_parser("models", help="fetch the published TinyTaxiNet and GAN generator (for --camera gan) "
+                                           "into the cache, checking their SHA-256")
+    models.add_argument("--source", default=None,
+                        help="a local folder holding the two NNet files, or a URL base (default: sisl/VerifyGAN "
+                             "on GitHub at a pinned commit)")
+    models.add_argument("--models-dir", default=None, help="write there instead of the cache's models/ folder")
+    models.add_argument("--check", action="store_true", help="only report whether the files are present and intact")
+    models.add_argument("--cache-dir", default=None)
+    models.set_defaults(handler=_models)
     cache_parser = sub.add_parser("cache", help="list or clear the artefact cache")
     cache_parser.add_argument("action", choices=["list", "clear"])
     cache_parser.add_argument("--cache-dir", default=None)

@@ -6,9 +6,12 @@ the functions `add_arguments(parser)`, `config_from_args(args, base)` and `run(c
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import importlib
+import importlib.util
 import json
+import re
 from pathlib import Path
 
 SCENARIOS = {
@@ -24,6 +27,13 @@ def scenario_module(name: str):
     if name not in SCENARIOS:
         raise SystemExit(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
     return importlib.import_module(SCENARIOS[name])
+
+
+def scenario_summary(name: str) -> str:
+    """Returns the first sentence of scenario `name`'s module docstring, read without importing the module."""
+    source = Path(importlib.util.find_spec(SCENARIOS[name]).origin).read_text()
+    paragraph = " ".join((ast.get_docstring(ast.parse(source)) or "").split("\n\n")[0].split())
+    return re.split(r"(?<!vs)\.\s", paragraph)[0].rstrip(".") + "."
 
 
 def config_class(module):

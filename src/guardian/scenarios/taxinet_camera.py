@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian import nn
+from guardian.nn import published
+from guardian.nn.published import GENERATOR_FILE, TINY_TAXINET_FILE
 from guardian.error_model import BandedBounder
 from guardian.scenarios import taxinet_errors
 from guardian.scenarios.taxinet_train import DATA_DIR, TrainingConfig
@@ -26,9 +28,7 @@ from guardian.sets import Box
 if TYPE_CHECKING:
     from guardian.scenarios.taxinet import TaxinetConfig
 
-DEFAULT_MODELS_DIR = Path(__file__).resolve().parents[3] / ".." / "shared" / "models"
-GENERATOR_FILE = "taxinet_gan_generator.nnet"
-TINY_TAXINET_FILE = "TinyTaxiNet.nnet"
+DEVELOPMENT_MODELS_DIR = Path(__file__).resolve().parents[3] / ".." / "shared" / "models"  # beside a checkout
 DEGREES_TO_RADIANS = np.array([1.0, math.pi / 180.0], dtype=np.float32)
 
 
@@ -57,11 +57,17 @@ class HeadingInRadians:
 
 
 def models_dir(config: TaxinetConfig) -> Path:
-    """Returns the folder of the published NNet files; raises ValueError if they are absent."""
-    folder = Path(config.models_dir) if config.models_dir else DEFAULT_MODELS_DIR
-    missing = [name for name in (GENERATOR_FILE, TINY_TAXINET_FILE) if not (folder / name).is_file()]
-    if missing:
-        raise ValueError(f"--camera gan needs {missing} in {folder.resolve()} (set --models-dir)")
+    """Returns the folder of the published NNet files: `models_dir` if set, else the cache's (`guardian models`
+    fills it), else a development checkout's ../shared/models; raises ValueError where they are absent."""
+    if config.models_dir:
+        folder = Path(config.models_dir)
+    else:
+        folder = next((f for f in (published.models_folder(), DEVELOPMENT_MODELS_DIR) if not published.missing(f)),
+                      published.models_folder())
+    absent = [name for name in (GENERATOR_FILE, TINY_TAXINET_FILE) if not (folder / name).is_file()]
+    if absent:
+        raise ValueError(f"--camera gan needs {absent} in {folder.resolve()}: run `guardian models` to fetch the "
+                         "published files into the cache, or set --models-dir to a folder holding them")
     return folder
 
 
