@@ -7,7 +7,7 @@ Three measurements, written as JSON (default benchmarks/out/camera_model.json):
 2. `state_sets`: X̄'s width on a region table (p_y ∈ [−7, −1] m × θ ∈ [5, 20]°, 24 × 30 cells) for
    each table setting, over 30 random states in [−5.5, −2.5] m × [8, 17]° with random z and a random
    ±ε attack, at ε = 0, 0.021 and 0.05; misses (x ∉ X̄) are counted.
-3. `latency`: `guardian bench --only camera-model`'s table (`guardian.bench_camera`): the runway's jitted
+3. `latency`: `guardian bench --only camera-model`'s table (`guardian.bench.camera`): the runway's jitted
    control step by outcome, and the bounder alone, with the camera model's X̄ and with CROWN's.
 4. `float32_deviation`: the largest |G in float32 − G in float64| over 100,000 uniform (z, state) samples,
    against the state bounder's allowance η.
@@ -20,8 +20,6 @@ Needs ../shared/models. Part 3 builds the full table if it is not cached (about 
 from __future__ import annotations
 
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -30,8 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian import bench_camera, nn
+from guardian import nn
+from guardian.bench import camera as bench_camera
 from guardian.runtime import use_synchronous_dispatch
+from guardian.scenarios.common import environment
 from guardian.sensors.cell_bounder import ROUNDING_ALLOWANCE, CellBounder
 from guardian.sensors.cell_table import build_cell_table
 from guardian.sensors.sensor_model import SensorModel
@@ -147,7 +147,7 @@ def main(out: str = "benchmarks/out/camera_model.json", *only: str) -> dict:
              "latency": bench_camera.run, "float32_deviation": lambda: float32_deviation(generator),
              "table_soundness": lambda: table_soundness(generator)}
     result = json.loads(Path(out).read_text()) if only and Path(out).exists() else {}
-    result["machine"] = {"processor": platform.processor(), "cpus": os.cpu_count()}
+    result["machine"] = environment()
     for name, part in parts.items():
         if not only or name in only:
             result[name] = part()

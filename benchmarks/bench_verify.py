@@ -15,8 +15,6 @@ command does (`guardian.runtime.use_synchronous_dispatch`); `--async-dispatch` k
 from __future__ import annotations
 
 import json
-import os
-import platform
 import sys
 from pathlib import Path
 
@@ -26,7 +24,7 @@ import numpy as np
 
 import guardian.nn as gnn
 from guardian.runtime import use_synchronous_dispatch
-from guardian.scenarios.common import call_times
+from guardian.scenarios.common import call_times, environment
 from guardian.sets import Box
 from guardian.verify import output_bounds
 
@@ -95,12 +93,9 @@ def main(argv: list[str]) -> None:
         results[name] = bench_network(build(jax.random.PRNGKey(0)), CNN_BATCH)
         tight = bench_network(build(jax.random.PRNGKey(0)), CNN_BATCH, "alpha-crown")
         results[f"{name}_alpha_crown"] = {**tight, "width_over_crown": tight["mean_width"] / results[name]["mean_width"]}
-    load = os.getloadavg() if hasattr(os, "getloadavg") else None
     report = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-                    "load_average_1_5_15": load, "python": platform.python_version(), "jax": jax.__version__,
-                    "device": str(jax.devices()[0]),
-                    "dispatch": "asynchronous" if asynchronous else "synchronous"},
+        "machine": environment() | {"device": str(jax.devices()[0]),
+                                    "dispatch": "asynchronous" if asynchronous else "synchronous"},
         "targets": {"single_call_us": 100, "relu_mlp_12x256_batch_boxes_per_s": 20000},
         "results": results,
     }
