@@ -273,7 +273,11 @@ def _landmarks_row(load: Load, present: bool) -> str:
                 f"`{ARTEFACTS[LANDMARKS]}` | not committed yet |")
     data = load(LANDMARKS)
     panels = data["panels"]
-    leave = lambda key: f"{panels[key]['trajectories_leaving_square']} of {panels[key]['trajectories']}"
+    def leave(key):  # of the trajectories that start in Ω* (the theorem's premise), as `guardian reproduce` counts
+        panel = panels[key]
+        inside = panel["trajectories"] - panel.get("trajectories_starting_outside_omega_star", 0)
+        return f"{panel['trajectories_leaving_square']} of {inside}"
+
     return (f"| [Landmark navigation](docs/landmarks.md) | leave the square: GUARDIAN {leave('square/guardian')} "
             f"(square), {leave('triangle/guardian')} (triangle); standard HJ {leave('square/hj')}, "
             f"{leave('triangle/hj')}; step {ms(panels['triangle/guardian']['step_time_ms'])} ms | "

@@ -164,3 +164,18 @@ def test_every_relative_link_points_to_a_file():
             if not (page.parent / path).exists():
                 broken.append(f"{page.relative_to(ROOT)}: {target}")
     assert broken == []
+
+
+def test_the_landmark_line_comes_from_its_artefact_once_there_is_one(tmp_path):
+    docs = tmp_path / "docs"
+    for path in generate.BLOCKS["results"].artefacts:
+        (docs / path).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / "docs" / path, docs / path)
+    assert "not committed yet" in generate.render("results", docs)
+    panel = {"trajectories": 20, "trajectories_starting_outside_omega_star": 0, "step_time_ms": 0.42}
+    panels = {f"{layout}/{name}": {**panel, "trajectories_leaving_square": 0 if name == "guardian" else 20}
+              for layout in ("square", "triangle") for name in ("hj", "guardian")}
+    (docs / generate.LANDMARKS).write_text(json.dumps({"panels": panels}))
+    line = next(row for row in generate.render("results", docs).splitlines() if "Landmark" in row)
+    assert "GUARDIAN 0 of 20 (square), 0 of 20 (triangle); standard HJ 20 of 20, 20 of 20" in line
+    assert "runs/landmarks.json" in line
