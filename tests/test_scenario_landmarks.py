@@ -267,6 +267,13 @@ def test_one_guardian_panel_keeps_the_attacked_loop_safe(tmp_path):
     assert panel["state_in_state_set_fraction"] == 1.0  # the true state is inside X̄ at every step
     assert 0.0 < panel["attack_shift"]["position_max_m"] < 0.5
     assert (tmp_path / "vulnerability.png").exists() and (tmp_path / "metrics.json").exists()
+    # the default V keeps Ω* inside the estimators' calibration domain, and the run stayed in it
+    domain = json.loads((tmp_path / "metrics.json").read_text())["calibration_domain"]
+    assert domain["mode"] == "constrain" and domain["covers_omega_star"]
+    assert domain["value_constraint"]["upper"][2:] == [3.0, 3.0]
+    assert [c["fraction_in_domain"] for c in domain["omega_star"]] == [1.0, 1.0]
+    premises = {p["name"]: p for p in metrics["guarantee"]["triangle"]["premises"]}
+    assert premises["states in the estimator's calibration domain"]["held"] is True
 
 
 @pytest.mark.slow
@@ -305,5 +312,7 @@ def test_cli_options_map_onto_the_config():
     assert scenario.config_from_args(parser.parse_args(["--estimator", "project"])) == scenario.LandmarksConfig()
     custom = scenario.config_from_args(parser.parse_args(["--landmarks", "0,0; 10,0;5,10"]))
     assert custom.layouts == ("0,0;10,0;5,10",)
+    assert scenario.LandmarksConfig().calibration_domain == "constrain"
+    assert scenario.config_from_args(parser.parse_args(["--calibration-domain", "report"])).calibration_domain == "report"
     with pytest.raises(ValueError):
         scenario.config_from_args(parser.parse_args(["--landmarks", "0,0;1,1", "--layout", "square"]))

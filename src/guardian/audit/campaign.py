@@ -91,8 +91,8 @@ def campaign(problem: AuditSpec | AuditProblem, trials: int, horizon: int, seed:
              adversary: AdversaryConfig = AdversaryConfig(), executor: ExecutorConfig | None = None) -> dict:
     """Returns the campaign's counts: attempts, violations (c < 0 at some step), Ω* exits, guarantee
     failures (only at steps under the premise), interventions with and without Assumption 2,
-    calibration misses (x ∉ X̄) and their rate, faults; batches of `batch_size` attempts run by
-    `executor` (default local; Ray needs `problem` as an AuditSpec)."""
+    calibration misses (x ∉ X̄), their rate and how many lay inside the calibration domain, faults;
+    batches of `batch_size` attempts run by `executor` (default local; Ray needs `problem` as an AuditSpec)."""
     if trials < 1 or horizon < 1 or batch_size < 1:
         raise ValueError(f"trials, horizon and batch_size must be >= 1, got {trials}, {horizon}, {batch_size}")
     executor = ExecutorConfig() if executor is None else executor
@@ -139,6 +139,9 @@ def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | Non
               **campaign(spec, trials, horizon, seed, batch_size or default_batch, executor=executor)}
     if problem.assumptions is not None:
         result["assumption_1"] = problem.assumptions.summary()
+    domain = problem.calibration_domain
+    result["calibration_domain"] = None if domain is None else {
+        "lower": np.asarray(domain.lower, float).tolist(), "upper": np.asarray(domain.upper, float).tolist()}
     miss_probability = getattr(problem.loop.bounder, "miss_probability", None)
     if miss_probability is not None:
         steps = result["attempts"] * result["horizon"]
@@ -181,6 +184,7 @@ def main(argv=None) -> int:
                        args.cache_dir, args.planted_bug, executor_from_args(args), config)
     keys = ("planted_bug", "attempts", "horizon", "violations", "omega_exits", "guarantee_steps", "guarantee_failures",
             "interventions_with_assumption_2", "interventions_without_assumption_2", "calibration_misses",
-            "calibration_miss_rate", "clean_estimate_misses", "seconds")
+            "calibration_miss_rate", "calibration_misses_in_domain", "calibration_misses_outside_domain",
+            "steps_outside_calibration_domain", "clean_estimate_misses", "seconds")
     print(json.dumps({k: result[k] for k in keys}, indent=2))
     return 0 if result["violations"] == 0 else 1

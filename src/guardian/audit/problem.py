@@ -28,7 +28,9 @@ class AuditProblem:
     the plant's D; perturbed observations are clipped to [observation_lower, observation_upper];
     nominal-control times are offset by a uniform draw from [0, time_span) s per attempt; initial
     filter states are drawn from `initial_region` ∩ Ω* (None: the grid), the region where the
-    estimator's error bound was calibrated (outside it Theorem 1's premise x ∈ X̄ is not claimed).
+    estimator's error bound was calibrated (outside it Theorem 1's premise x ∈ X̄ is not claimed);
+    `calibration_domain` (filter-state coordinates; None: not stated) is the box of states the error
+    bound was calibrated on: the audit counts the steps with x ∉ X̄ inside it and outside it apart.
     """
 
     loop: ClosedLoop
@@ -42,6 +44,7 @@ class AuditProblem:
     observation_upper: float = math.inf
     time_span: float = 0.0
     initial_region: Box | None = None
+    calibration_domain: Box | None = None
 
 
 @dataclass(frozen=True)

@@ -6,14 +6,16 @@ from __future__ import annotations
 import numpy as np
 
 
-def summarize(margins, values, intervened, held, covered, clean_covered, faulted, widths, hostile,
-              keep_premise) -> dict:
+def summarize(margins, values, intervened, held, covered, clean_covered, faulted, widths, in_domain=None, *,
+              hostile, keep_premise) -> dict:
     """Returns the counts of a campaign's records (`attempt`'s, stacked over attempts; `hostile`,
     `keep_premise` per attempt), with the step of each violating attempt's first violation (sorted; step
     k: c(x_k) < 0). Guarantee failures count only steps under the premise (V(x_t) >= 0,
     x_t ∈ X̄_t, no intervention or Assumption 2 held) followed by V(x_{t+1}) < 0; calibration misses
-    are the steps with x_t ∉ X̄_t, on their own."""
+    are the steps with x_t ∉ X̄_t, on their own, split by `in_domain` (x_t in the calibration domain,
+    the premise of the error bound; None: all steps are) into those inside and outside it."""
     trials, horizon = intervened.shape
+    in_domain = np.ones_like(covered, bool) if in_domain is None else np.asarray(in_domain, bool)
     in_safe_set = values[:, :-1] >= 0
     premise = in_safe_set & covered & (~intervened | held)
     failures = premise & (values[:, 1:] < 0)
@@ -41,6 +43,11 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
         "calibration_misses": int((~covered).sum()),
         "calibration_miss_rate": float((~covered).sum() / steps),
         "calibration_misses_in_safe_set": int((~covered & in_safe_set).sum()),
+        "calibration_misses_in_domain": int((~covered & in_domain).sum()),
+        "calibration_misses_outside_domain": int((~covered & ~in_domain).sum()),
+        "steps_outside_calibration_domain": int((~in_domain).sum()),
+        "steps_outside_calibration_domain_in_safe_set": int((~in_domain & in_safe_set).sum()),
+        "attempts_leaving_calibration_domain": int(np.any(~in_domain, axis=1).sum()),
         "clean_estimate_misses": int((~clean_covered).sum()),
         "fault_steps": int(faulted.sum()),
         "state_set_width": _width_summary(widths, violating),

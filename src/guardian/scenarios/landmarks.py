@@ -44,15 +44,19 @@ from guardian import cache
 from guardian.attacks import PGD
 from guardian.bounds import PointBounder
 from guardian.filters import Decision, GuardianFilter, HJFilter, SafetyFilter
+from guardian.guarantee import loop_premises, statement, value_certified
+from guardian.nn.calibrate import CONFIDENCE
 from guardian.range_sensor import landmarks, layout_spec, ranges
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
 from guardian.scenarios.common import add_bound_arguments, bound_options, refine_budget, write_run_files
 from guardian.scenarios.landmarks_analysis import panel_metrics, plot, vulnerability_maps
+from guardian.scenarios.landmarks_domain import (MODES as CALIBRATION_DOMAIN_MODES, cache_key, constrained,
+                                                 constraint_box, domain_premise, domain_record, estimators_domain)
 from guardian.scenarios.landmarks_joint import (VALUE_FUNCTION_KINDS, build_joint_value_function, joint_filter,
                                                 parse_joint_grid, value_dims, value_function_entry)
 from guardian.scenarios.landmarks_path import PaperPath, circle_controller, path_starts, tracking_controller
-from guardian.scenarios.landmarks_train import TrainingConfig, load_or_train
+from guardian.scenarios.landmarks_train import TrainingConfig, calibration, load_or_train
 from guardian.sets import Box
 from guardian.sim import ClosedLoop
 from guardian.systems.double_integrator import AXIS_DIMS, DoubleIntegrator, double_integrator
@@ -110,6 +114,8 @@ class LandmarksConfig:
     joint_num_controls: int = 5  # "joint": per input, of the DP's and the filter's coarse 5² control lattice
     joint_certificate: bool = False  # "joint": attach the invariance certificate (costly in 4-D; landmarks_joint)
     analysis_nodes: int = 40  # positions per axis of the κ / vol(X̄) grid (cell centres)
+    calibration_domain: str = "constrain"  # "constrain": V's safe set is the square ∩ the estimators' calibration
+    # domain (landmarks_domain); "report": the square alone, metrics record how much of Ω* the domain covers
     estimator_seed: int = 0
     estimator_hidden: tuple[int, ...] = (256, 256)  # the committed weights; (256, 256, 256): the authors'
     estimator_training_noise: float = 0.01  # std of training range noise (m); 0.1: the authors'
@@ -159,19 +165,26 @@ def make_plant(config: LandmarksConfig) -> DoubleIntegrator:
                              config.safe_lower, config.safe_upper)
 
 
-def value_systems(config: LandmarksConfig) -> tuple[LinearSystem, ...]:
-    """Returns the systems the config's value functions belong to: the two axes, or the joint plant."""
+def value_systems(config: LandmarksConfig, cache_dir=None) -> tuple[LinearSystem, ...]:
+    """Returns the systems the config's value functions belong to: the two axes, or the joint plant, with
+    the safe set intersected with the calibration domain under "constrain" (`landmarks_domain.constraint_box`)."""
     plant = make_plant(config)
-    return (plant.joint_system(),) if config.value_function == "joint" else plant.axes
+    box = constraint_box(config, cache_dir)
+    if config.value_function == "joint":
+        return (constrained(plant.joint_system(), box, range(PLANT_DIM)),)
+    return tuple(constrained(axis, box, dims) for axis, dims in zip(plant.axes, AXIS_DIMS))
 
 
 def build_value_functions(config: LandmarksConfig, cache_dir=None) -> tuple[list, list[bool]]:
     """Returns ([V_x, V_y], [was_cached, ...]): each axis's discrete-time value function, the solve
     report and the invariance certificate in its metadata; for `value_function = "joint"`,
-    ([V], [was_cached]) with the joint 4-D V (`landmarks_joint.build_joint_value_function`)."""
+    ([V], [was_cached]) with the joint 4-D V (`landmarks_joint.build_joint_value_function`). Under
+    `calibration_domain = "constrain"` each V's safe set is the square ∩ the estimators' calibration
+    domain (`value_systems`; the box is part of the cache key)."""
     plant = make_plant(config)
+    box = constraint_box(config, cache_dir)
     if config.value_function == "joint":
-        value_fn, was_cached = build_joint_value_function(config, plant, cache_dir)
+        value_fn, was_cached = build_joint_value_function(config, plant, cache_dir, box)
         return [value_fn], [was_cached]
     if config.value_function != "axes":
         raise ValueError(f"landmarks: value_function must be one of {VALUE_FUNCTION_KINDS}, got {config.value_function!r}")
@@ -179,10 +192,10 @@ def build_value_functions(config: LandmarksConfig, cache_dir=None) -> tuple[list
                 (config.position_grid_upper, config.velocity_grid_bound), config.grid_nodes)
     solver = SolverConfig(num_controls=config.num_controls, tolerance=config.solver_tolerance)
     value_fns, cached = [], []
-    for axis in plant.axes:
+    for axis in value_systems(config, cache_dir):
         build = lambda axis=axis: with_certificate(solve_discrete(axis, grid, solver)[0], axis, solver.num_controls)
         value_fn, was_cached = cache.cached_value_function(
-            "double_integrator_axis", config.value_function_config(), build, cache_dir)
+            "double_integrator_axis", cache_key(config.value_function_config(), box), build, cache_dir)
         value_fns.append(value_fn)
         cached.append(was_cached)
     return value_fns, cached
@@ -357,17 +370,19 @@ def initial_states(config: LandmarksConfig, layout: str, value_fns=None) -> jax.
 
 # ----- run ---------------------------------------------------------------------------------------
 def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
-    """Runs the chosen filters on the chosen layouts; writes vulnerability.png, metrics.json, config.json."""
+    """Runs the chosen filters on the chosen layouts; writes vulnerability.png, metrics.json, config.json
+    (with the calibration domain's coverage of Ω* and, per layout, GUARDIAN's guarantee)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     value_fns, cached = build_value_functions(config, cache_dir)
     lattice = {"num_controls": config.joint_num_controls} if config.value_function == "joint" else {}
-    assumptions = tuple(assumption_maps(system, v, **lattice) for system, v in zip(value_systems(config), value_fns))
+    assumptions = tuple(assumption_maps(system, v, **lattice)
+                        for system, v in zip(value_systems(config, cache_dir), value_fns))
     x0, started_inside, initial_record = draw_initial_states(config, value_fns)
     if not started_inside.all():
         log.warning("%d of %d initial states are outside Ω* after %d redraws: not counted as departures",
                     int(np.sum(~started_inside)), len(x0), MAX_REDRAWS)
-    panels, layout_metrics, trajectories, maps = {}, {}, {}, {}
+    panels, layout_metrics, trajectories, maps, guarantees = {}, {}, {}, {}, {}
     for layout in config.layouts:
         net, metadata, source = load_or_train(config.training_config(layout), cache_dir)
         bounder = make_bounder(config, net, metadata)
@@ -388,6 +403,9 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
             trajectories[(layout, filter_name)] = rollout(z0s, keys, config.num_steps)
             panels[f"{layout}/{filter_name}"] = panel_metrics(config, make_plant(config), loop,
                                                               trajectories[(layout, filter_name)], started_inside)
+            if filter_name == "guardian":
+                guarantees[layout] = run_guarantee(config, panels[f"{layout}/guardian"], value_fns, x0,
+                                                   trajectories[(layout, "guardian")], metadata)
             log.info("%s/%s: %s", layout, filter_name, panels[f"{layout}/{filter_name}"])
     plot(config, trajectories, maps, out / "vulnerability.png")
     summary = {name: {k: p[k] for k in ("trajectories_leaving_square", "trajectories_starting_outside_omega_star",
@@ -406,10 +424,28 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
         "layouts": layout_metrics,
         "value_function": value_function_entry(config, value_fns, cached, assumptions, build_value_functions(
             dataclasses.replace(config, value_function="axes"), cache_dir)[0] if len(value_fns) == 1 else value_fns),
+        "calibration_domain": domain_record(config, value_fns, estimators_domain(config, cache_dir),
+                                            constraint_box(config, cache_dir)),
+        "guarantee": guarantees,
         "summary": summary,
     }
     write_run_files(out, dataclasses.asdict(config), metrics)
     return metrics
+
+
+def run_guarantee(config: LandmarksConfig, panel: dict, value_fns, x0, trajectories, metadata: dict) -> dict:
+    """Returns the guarantee of one layout's GUARDIAN run (per trajectory of `num_steps` steps): the
+    loop's premises (`guarantee.loop_premises`, x₀ ∈ Ω* as the smallest V(x₀), V certified on every
+    axis), the premise that every visited state lay in the estimator's calibration domain, and a
+    probability only where none failed."""
+    initial_value = float(np.min(jax.vmap(lambda x: axis_values(value_fns, x))(jnp.asarray(x0))))
+    certificates = [value_certified(v) for v in value_fns]
+    certified = None if None in certificates else all(certificates)
+    premises = loop_premises(panel, initial_value, certified)
+    error = calibration(metadata)
+    premises.append(domain_premise(np.asarray(trajectories.states[:, :, :PLANT_DIM]), error.domain))
+    return statement(premises, error.miss_probability, config.num_steps, error.miss_probability_at_confidence,
+                     CONFIDENCE)
 
 
 def parse_landmarks(text: str) -> str:
@@ -436,6 +472,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--value-function", choices=VALUE_FUNCTION_KINDS, default=None,
                         help="axes: a 2-D V and a scalar filter per axis (default); joint: one 4-D V and the "
                              "2-input filter on the whole X̄ (solved on first use, minutes, cached)")
+    parser.add_argument("--calibration-domain", choices=CALIBRATION_DOMAIN_MODES, default=None,
+                        help="constrain: V's safe set is the square ∩ the estimators' calibration domain "
+                             "(default); report: the square alone, metrics.json records Ω*'s coverage")
     parser.add_argument("--joint-grid", default=None, metavar="P,V",
                         help="joint V's nodes per axis: P positions, V velocities (default: the config's)")
     add_bound_arguments(parser, LandmarksConfig)
@@ -468,5 +507,7 @@ def config_from_args(args: argparse.Namespace, base: LandmarksConfig = Landmarks
         changes["value_function"] = args.value_function
     if args.joint_grid is not None:
         changes["joint_grid_nodes"] = parse_joint_grid(args.joint_grid)
+    if getattr(args, "calibration_domain", None) is not None:
+        changes["calibration_domain"] = args.calibration_domain
     return dataclasses.replace(config, **changes, **bound_options(args, config))
 

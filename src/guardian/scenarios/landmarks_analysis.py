@@ -142,6 +142,7 @@ def panel_metrics(config, plant, loop, trajectories, started_inside) -> dict:
         "steps_with_intervention": int(np.any(intervened, axis=-1).sum()),
         "faults": int(np.sum(np.asarray(trajectories.decisions.fault) != 0)),
         "state_in_state_set_fraction": float(contained.mean()),
+        "true_state_outside_state_set_steps": int((~contained).sum()),
         "state_set_width": state_set_widths(sets, ("p_x_m", "p_y_m", "v_x_m_per_s", "v_y_m_per_s")),
         "bound_methods": bound_method_counts(trajectories.decisions),
         "step_time_ms": latency["median_ms"],

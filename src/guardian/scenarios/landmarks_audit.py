@@ -9,10 +9,12 @@ either axis intervened, Assumption 2 held where it held on every axis that inter
 Theorem 1 on each axis then claims exactly the harness's guarantee: V(x_{t+1}) >= 0 whenever
 V(x_t) >= 0, x_t ∈ X̄_t and every intervening axis had Assumption 2.
 
-Initial filter states are drawn from the estimator's calibration domain (positions in
-`operating_position`, speeds per axis <= `operating_speed`) ∩ Ω*, each lifted to a loop state with
-the history of its constant-velocity past; nominal-control times are uniform over the run's duration
-(the tracker pulls toward the path's point at that time from wherever the state is). The adversary
+Initial filter states are drawn from the estimator's calibration domain (the box its calibration
+records: the bounding box of its calibration states) ∩ Ω*, each lifted to a loop state with the
+history of its constant-velocity past; the audit counts the steps with x ∉ X̄ inside and outside
+that domain apart (under the default `calibration_domain = "constrain"` Ω* lies inside it).
+Nominal-control times are uniform over the run's duration (the tracker pulls toward the path's
+point at that time from wherever the state is). The adversary
 replaces the scenario's attack. The harness's hostile nominal controller picks between ū·(1, 1) and
 −ū·(1, 1) (its choice of "the control bound" for a vector control).
 """
@@ -31,7 +33,7 @@ from guardian.range_sensor import landmarks
 from guardian.reach import Grid
 from guardian.reach.assumptions import assumption_maps
 from guardian.scenarios import landmarks as scenario
-from guardian.scenarios.landmarks_train import load_or_train
+from guardian.scenarios.landmarks_train import calibration, load_or_train
 from guardian.sets import Box
 from guardian.systems.double_integrator import AXIS_DIMS, DoubleIntegrator
 
@@ -131,7 +133,8 @@ def landmarks_problem(config=None, cache_dir=None, filter_name: str = "guardian"
     config = scenario.LandmarksConfig() if config is None else config
     value_fns, _ = scenario.build_value_functions(config, cache_dir)
     plant = scenario.make_plant(config)
-    assumptions = tuple(assumption_maps(axis, v) for axis, v in zip(plant.axes, value_fns))
+    assumptions = tuple(assumption_maps(axis, v)
+                        for axis, v in zip(scenario.value_systems(config, cache_dir), value_fns))
     axis_filters = scenario.make_filter(config, filter_name, value_fns, assumptions)
     if planted_bug is not None:
         axis_filters = scenario.AxisFilters(tuple(plant_bug(f, planted_bug) for f in axis_filters.filters))
@@ -144,9 +147,10 @@ def landmarks_problem(config=None, cache_dir=None, filter_name: str = "guardian"
     def lift(key, states):
         return jax.vmap(lambda x: scenario.loop_state(x, landmark_positions, config.sampling_time))(states)
 
+    domain = calibration(metadata).domain
     (p_lo, p_hi), v = training.operating_position, training.operating_speed
-    region = Box(np.array([p_lo, p_lo, -v, -v]), np.array([p_hi, p_hi, v, v]))
+    region = Box(np.array([p_lo, p_lo, -v, -v]), np.array([p_hi, p_hi, v, v])) if domain is None else domain
     system = JointSystem(plant)
     return AuditProblem(loop, system, JointValue(tuple(value_fns)), None, system.disturbance,
                         filter_state=lambda z: z[:scenario.PLANT_DIM], lift=lift, observation_lower=0.0,
-                        time_span=config.duration, initial_region=region)
+                        time_span=config.duration, initial_region=region, calibration_domain=domain)

@@ -26,15 +26,19 @@ by default: on 9⁴ nodes it did not finish in 3 CPU-minutes on two cores; docs/
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 
 from guardian import cache
+from guardian.nn.calibrate import domain_as_dict
 from guardian.filters import GuardianFilter, HJFilter
 from guardian.reach import Grid, SolverConfig, ValueFunction, solve_discrete, with_certificate
 from guardian.reach.invariance import safe_set_mask
 from guardian.scenarios.common import value_function_record
 from guardian.scenarios.landmarks_analysis import value_function_metrics
+from guardian.sets import Box
 from guardian.systems.double_integrator import AXIS_DIMS, DoubleIntegrator, braking_distance
 
 VALUE_FUNCTION_KINDS = ("axes", "joint")
@@ -69,20 +73,30 @@ def joint_value_function_config(config) -> dict:
     return {"system": "double_integrator_joint", **{k: getattr(config, k) for k in keys}}
 
 
-def solve_joint(config, plant: DoubleIntegrator) -> ValueFunction:
-    """Returns the joint V of the config's plant on `joint_grid` (the DP on `plant.joint_system()`, a
-    `joint_num_controls`² control lattice), with its solve report and, given `joint_certificate`, its
-    invariance certificate in the metadata."""
+def solve_joint(config, plant: DoubleIntegrator, constraint: Box | None = None) -> ValueFunction:
+    """Returns the joint V of the config's plant on `joint_grid` (the DP on `plant.joint_system()`, its
+    safe box intersected with `constraint` where given, a `joint_num_controls`² control lattice), with
+    its solve report and, given `joint_certificate`, its invariance certificate in the metadata."""
     system = plant.joint_system()
+    if constraint is not None:
+        safe = system.safe_box
+        system = dataclasses.replace(system, safe_box=Box(
+            np.maximum(np.asarray(safe.lower, float), np.asarray(constraint.lower, float)),
+            np.minimum(np.asarray(safe.upper, float), np.asarray(constraint.upper, float))))
     solver = SolverConfig(num_controls=config.joint_num_controls, tolerance=config.solver_tolerance)
     value_fn = solve_discrete(system, joint_grid(config), solver)[0]
     return with_certificate(value_fn, system, solver.num_controls) if config.joint_certificate else value_fn
 
 
-def build_joint_value_function(config, plant: DoubleIntegrator, cache_dir=None) -> tuple[ValueFunction, bool]:
-    """Returns (joint V, was_cached): `solve_joint` through the artefact cache."""
-    return cache.cached_value_function("double_integrator_joint", joint_value_function_config(config),
-                                       lambda: solve_joint(config, plant), cache_dir)
+def build_joint_value_function(config, plant: DoubleIntegrator, cache_dir=None,
+                               constraint: Box | None = None) -> tuple[ValueFunction, bool]:
+    """Returns (joint V, was_cached): `solve_joint` through the artefact cache (`constraint`, the
+    plant-state box the safe set is intersected with, in the key where given)."""
+    key = joint_value_function_config(config)
+    if constraint is not None:
+        key = {**key, "calibration_domain": domain_as_dict(constraint)}
+    return cache.cached_value_function("double_integrator_joint", key,
+                                       lambda: solve_joint(config, plant, constraint), cache_dir)
 
 
 def joint_filter(config, plant: DoubleIntegrator, name: str, value_fn: ValueFunction,

@@ -10,7 +10,10 @@ Model: a 12 → 256 → 256 → 4 ReLU MLP with frozen input/output standardizat
 error bound e_x̂ is calibrated (`guardian.nn.calibrate_error`) on held-out trajectories measured
 like the closed loop measures them (noise-free ranges), restricted to the operating domain
 (positions within 0.5 m of the square, speeds per axis <= 4 m/s), then checked on a separate
-test set. Training runs in stages of decreasing learning rate.
+test set. Training runs in stages of decreasing learning rate. The calibration records its state
+domain: the bounding box of the calibration states (the draw's speeds stay within about 3.1-3.3 m/s
+per axis, inside the 4 m/s the restriction allows); `recover_domain` rebuilds it from the config
+for a model whose metadata lacks it.
 
 Committed weights: src/guardian/data/landmarks/<layout>.npz in the project's network format,
 with the training config, the calibration and the test coverage in its metadata. Rebuild them
@@ -150,6 +153,20 @@ def operating_samples(config: TrainingConfig, inputs: np.ndarray, targets: np.nd
     return inputs[inside], targets[inside]
 
 
+def calibration_samples(config: TrainingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Returns the calibration draw (inputs (N, 3L), true states (N, 4)): held-out noise-free
+    trajectories restricted to the operating domain."""
+    k_cal = jax.random.split(jax.random.PRNGKey(config.seed), 4)[1]
+    return operating_samples(config, *dataset(k_cal, config, config.num_calibration_trajectories, 0.0))
+
+
+def recover_domain(config: TrainingConfig) -> dict:
+    """Returns the calibration's state domain (`nn.calibrate.domain_as_dict`: the bounding box of
+    the calibration states) rebuilt from the config's draw."""
+    states = calibration_samples(config)[1].astype(float)
+    return {"lower": states.min(axis=0).tolist(), "upper": states.max(axis=0).tolist()}
+
+
 def train_estimator(config: TrainingConfig) -> tuple[nn.Network, dict]:
     """Returns (network, metadata): the trained estimator and its training/calibration record."""
     start = time.perf_counter()
@@ -161,7 +178,7 @@ def train_estimator(config: TrainingConfig) -> tuple[nn.Network, dict]:
     for stage, (steps, rate) in enumerate(zip(config.train_steps, config.learning_rates)):
         net, history = nn.train_regression(net, inputs, targets, steps=steps, batch_size=config.batch_size,
                                            learning_rate=rate, seed=config.seed + stage)
-    cal_inputs, cal_targets = operating_samples(config, *dataset(k_cal, config, config.num_calibration_trajectories, 0.0))
+    cal_inputs, cal_targets = calibration_samples(config)
     cal_estimates = np.asarray(net(cal_inputs))
     cal_errors = np.abs(cal_estimates - cal_targets)
     raw = nn.calibrate_error(cal_targets, cal_estimates, quantile=config.quantile)
@@ -204,11 +221,25 @@ def load_or_train(config: TrainingConfig, cache_dir=None) -> tuple[nn.Network, d
             except ValueError:
                 continue
             if metadata.get("training_config") == config.as_dict():
-                return net, metadata, source
+                return net, with_domain(metadata, config), source
     log.info("training the %s-layout estimator (no committed or cached weights match the config)", config.layout)
     net, metadata = train_estimator(config)
     nn.save(net, cached, metadata=metadata)
     return net, metadata, "trained"
+
+
+def with_domain(metadata: dict, config: TrainingConfig) -> dict:
+    """Returns `metadata` with its calibration's state domain, recovered from the config's
+    calibration draw (`recover_domain`) where the record lacks it."""
+    if metadata["calibration"].get("domain") is not None:
+        return metadata
+    log.info("recovering the %s estimator's calibration domain from its calibration draw", config.layout)
+    return {**metadata, "calibration": {**metadata["calibration"], "domain": recover_domain(config)}}
+
+
+def calibration(metadata: dict) -> nn.ErrorCalibration:
+    """Returns the ErrorCalibration recorded in an estimator's metadata."""
+    return nn.ErrorCalibration.from_dict(metadata["calibration"])
 
 
 def main(argv=None) -> int:
