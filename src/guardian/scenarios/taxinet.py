@@ -42,7 +42,8 @@ from guardian.scenarios.taxinet_report import plot, state_sets_along, trajectory
 from guardian.error_model import BandedBounder, ErrorBands
 from guardian.guarantee import Premise, loop_premises, statement, value_certified
 from guardian.scenarios import taxinet_errors
-from guardian.scenarios.taxinet_camera import HeadingInRadians, camera_model_bounder, error_draw_function, make_camera
+from guardian.scenarios.taxinet_camera import (DEGREES_TO_RADIANS, HeadingInRadians, camera_model_bounder,
+                                               error_draw_function, make_camera)
 from guardian.scenarios.taxinet_control import ATTACKS, attack_reach, make_attack, make_nominal
 from guardian.sim import ClosedLoop
 from guardian.systems.taxi import plant_disturbance_box, plant_step, taxi_system
@@ -87,7 +88,9 @@ class TaxinetConfig:
     # The error model of X̄ (guardian.error_model, guardian.scenarios.taxinet_errors): "held-out" — the
     # estimator's own calibration (the maximum over its held-out images); "global" — one bound from a
     # draw of `error_samples` images at `miss_probability`; "bands" — one bound per band of the true
-    # heading (`heading_bands`, deg), each at `miss_probability`
+    # heading (`heading_bands`, deg), each at `miss_probability`; "cells" — one bound per cell of the grid
+    # `error_cells` over the true (p_y m, θ deg), each on its own stratified draw at `miss_probability`
+    # (Mondrian calibration; X̄ holds only states of the grid: beyond it x ∈ X̄ is a failed premise)
     error_model: str = "held-out"
     # "camera-model" (camera "gan" only): X̄ from the generator's cell table, no error term (guardian.sensors.cell_bounder)
     camera_model_cells: tuple[int, int] = (88, 120)  # cells over the generator's ±11 m × ±30°: 0.25 m × 0.5°
@@ -99,6 +102,8 @@ class TaxinetConfig:
     error_region: str = "runway"  # calibrate on |p_y| <= 10 m ("runway") or on its states in Ω* ("safe-set")
     miss_probability: float = 1e-4  # δ per observation of the "global" and "bands" models
     heading_bands: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
+    error_cells: tuple[tuple[float, ...], tuple[float, ...]] = ((-10.0, -5.0, 0.0, 5.0, 10.0),
+                                                                (-30.0, -15.0, 0.0, 15.0, 30.0))
     error_samples: int = 200_000
     error_seed: int = 1
     # The safe set also bounds |θ| (deg) to the estimator's calibrated range, so that Theorem 1's
@@ -178,6 +183,17 @@ def bounder_of(config: TaxinetConfig, estimator: nn.Network, bands: ErrorBands) 
     """Returns the `bound_method` bounder of X̄: the verified box of the estimate and the error model `bands`."""
     zero_error = jnp.zeros(estimator.output_size, jnp.float32)
     return HeadingInRadians(BandedBounder(CrownBounder(estimator, zero_error, config.bound_method), bands))
+
+
+def error_cells_of(bounder) -> tuple:
+    """Returns ((observation, filter state [p_y m, θ rad]) ↦ (the error model's cell of the state, whether the
+    clean estimate is within its e), δ_c per cell) of a bounder with an error model; (None, ()) otherwise."""
+    banded = getattr(bounder, "bounder", None)
+    if not isinstance(banded, BandedBounder):
+        return None, ()
+    to_degrees = jnp.asarray(1.0 / DEGREES_TO_RADIANS, jnp.float32)
+    return (lambda observation, state: banded.error_cell(observation, state * to_degrees),
+            tuple(float(d) for d in banded.bands.miss_probabilities))
 
 
 def make_bounder(config: TaxinetConfig, estimator: nn.Network, calibration: dict, value_fn=None) -> HeadingInRadians:
@@ -270,6 +286,12 @@ def run_guarantee(config: TaxinetConfig, guardian_metrics: dict, value_fn, error
     premises = loop_premises(guardian_metrics, initial_value, value_certified(value_fn))
     if config.error_model == "camera-model":
         premises += [Premise(text, None) for text in error_record["premises"]]
+    elif config.error_model == "cells":
+        (y_low, *_, y_high), (h_low, *_, h_high) = config.error_cells
+        premises.append(Premise("x_t within the error model's cells", None,
+                                f"p_y in [{y_low:g}, {y_high:g}] m, θ in [{h_low:g}, {h_high:g}]°: X̄ holds no other state"))
+        premises.append(Premise("states drawn as in each cell's calibration", None,
+                                "uniform within the cell; any distribution over the cells"))
     else:
         premises.append(Premise("states drawn as in the error model's calibration", None,
                                 f"region {config.error_region}"))
