@@ -11,6 +11,8 @@
 
 All return a Box of the flattened outputs over the flattened input box and are sound; the budget
 keywords are those of the method's function (`iterations`, `rounds`, `batch`, `time_limit`, ...).
+`output_bounds` pads every method's box by `rounding.rounding_error` (its float32 forward error and
+the method's own rounding), so that the box holds the float32 output `net(x)` too.
 "ibp", "crown", "alpha-crown" and "forward" bound any `Network` graph; "bab" and "milp" work on chains of
 linear layers and elementwise activations and raise ValueError for other graphs (skip connections,
 joins, max pooling).
@@ -25,6 +27,7 @@ from guardian.verify.crown import crown_bounds
 from guardian.verify.forward import forward_bounds
 from guardian.verify.ibp import ibp_bounds
 from guardian.verify.milp import milp_bounds
+from guardian.verify.rounding import pad_for_rounding
 
 METHODS = {"ibp": ibp_bounds, "crown": crown_bounds, "alpha-crown": alpha_crown_bounds, "bab": bab_bounds,
            "forward": forward_bounds, "milp": milp_bounds}
@@ -32,7 +35,8 @@ JITTABLE_METHODS = ("ibp", "crown", "alpha-crown", "bab", "forward")
 
 
 def output_bounds(net, box: Box, method: str = "crown", **budget) -> Box:
-    """Returns the `method` box of the flattened outputs (m,) of `net` over the flattened input box (n,)."""
+    """Returns the `method` box of the flattened outputs (m,) of `net` over the flattened input box (n,), padded by
+    `rounding_error` (it holds `net(x)` in float32 and in real arithmetic for every x of the box)."""
     if method not in METHODS:
         raise ValueError(f"output_bounds: method must be one of {sorted(METHODS)}, got {method!r}")
-    return METHODS[method](net, box, **budget)
+    return pad_for_rounding(net, box, METHODS[method](net, box, **budget))
