@@ -4,7 +4,8 @@ An offline reference and test oracle, never on the per-step path. The network is
 `AffineChain` (leading Clips applied to the box, Normalizations folded) and encoded with the
 variables x (the input box), h_k = σ_k(z_k) for every block k < K, with z_k = W_k h_{k-1} + b_k
 substituted (h_{-1} = x), and one binary δ per unstable neuron, l < 0 < u for CROWN's bounds [l, u]
-of its z padded outward. With a the negative slope (0 for ReLU), h = max(z, a z) is exactly:
+of its z padded outward (by the bound on their float32 rounding and PAD). With a the negative
+slope (0 for ReLU), h = max(z, a z) is exactly:
 - stable, l >= 0: h = z; stable, u <= 0: h = a z;
 - unstable: h >= z, h >= a z, h <= z - (1 - a) l (1 - δ), h <= a z + (1 - a) u δ.
   For a < 1, δ = 1 leaves h = z and forces z >= 0 (from h >= a z); δ = 0 leaves h = a z and
@@ -21,9 +22,10 @@ import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import coo_array
 
-from guardian.nn.network import Network
+from guardian.nn.network import Activation, Clip, Network
 from guardian.sets import Box
 from guardian.verify.affine_chain import RELU_TYPES, AffineChain, lower_network, negative_slope
+from guardian.verify.rounding import node_rounding_errors
 
 PAD = 1e-6  # relative outward padding of every bound: PAD * (1 + |bound|)
 
@@ -65,8 +67,18 @@ def _block_rows(weight, bias, lower, upper, unstable, slope, columns):
     return (rows, cols, values), row_lower, row_upper
 
 
-def _program(chain: AffineChain):
-    """Returns (constraint, bounds, integrality, first column of h_{K-1}): the MILP of the chain's graph over its box.
+def _pre_activation_rounding(net: Network, box: Box) -> list:
+    """Returns, per activation of the lowered chain, `rounding_error`'s bound (F + V) at its input node (n_k,) in
+    float64: how far CROWN's float32 intermediate bounds can miss the values they bound."""
+    errors = node_rounding_errors(net, box)
+    leading = next((i for i, layer in enumerate(net.layers) if not isinstance(layer, Clip)), len(net.layers))
+    nodes = [i for i, layer in enumerate(net.layers) if isinstance(layer, Activation) and i >= leading]
+    return [_float64(errors[i][0] + errors[i][1]).reshape(-1) for i in nodes]
+
+
+def _program(chain: AffineChain, rounding: list):
+    """Returns (constraint, bounds, integrality, first column of h_{K-1}): the MILP of the chain's graph over its box,
+    each intermediate bound of the chain moved outward by `rounding` (per activation, (n_k,)).
 
     Columns: x, h_0, ..., h_{K-1} (starts[k + 1] is h_k's first; h_{K-1} is x when K = 0), then the
     δ of every block in order.
@@ -77,7 +89,7 @@ def _program(chain: AffineChain):
     entries = [(np.zeros(0, int), np.zeros(0, int), np.zeros(0))]
     row_lower, row_upper, num_rows, num_deltas = [np.zeros(0)], [np.zeros(0)], 0, 0
     for k, activation in enumerate(chain.activations):
-        lower, upper = _padded(_float64(chain.pre_lower[k]), _float64(chain.pre_upper[k]))
+        lower, upper = _padded(_float64(chain.pre_lower[k]) - rounding[k], _float64(chain.pre_upper[k]) + rounding[k])
         slope, unstable = negative_slope(activation), (lower < 0) & (upper > 0)
         (rows, cols, values), block_lower, block_upper = _block_rows(
             _float64(chain.weights[k]), _float64(chain.biases[k]), lower, upper, unstable, slope,
@@ -99,12 +111,14 @@ def _program(chain: AffineChain):
 
 
 def _minimum(objective, program, fallback: float, options: dict) -> float:
-    """Returns a lower bound of min objective (n_{K-1},) · h_{K-1} over the program: HiGHS's dual bound, the LP
-    optimum, or `fallback`.
+    """Returns a lower bound of min objective (n_{K-1},) · h_{K-1} over the program: what HiGHS proves at
+    optimality, the larger of that and `fallback` (CROWN's bound) at a time or iteration limit, else `fallback`.
 
-    The dual bound where HiGHS reports one (valid at optimality and at a time limit alike); the
-    optimum where the solved problem has no integer variable (HiGHS then reports no dual bound);
-    otherwise (a limit hit before any bound) `fallback`, CROWN's bound.
+    HiGHS proves its dual bound at optimality and at a limit alike (the least bound of its open
+    nodes; none before it has one), and the optimum where the solved problem has no integer
+    variable (it then reports no dual bound); any other status proves nothing. An infeasible or
+    unbounded program raises RuntimeError: the box is not empty and every variable is bounded, so
+    that is an error in the encoding.
     """
     constraint, bounds, integrality, start = program
     c = np.zeros(integrality.size)
@@ -113,9 +127,14 @@ def _minimum(objective, program, fallback: float, options: dict) -> float:
     if result.status in (2, 3):
         raise RuntimeError(f"milp: the encoding is {'infeasible' if result.status == 2 else 'unbounded'}: "
                            f"{result.message}")
-    if result.mip_dual_bound is not None and np.isfinite(result.mip_dual_bound):
-        return float(result.mip_dual_bound)
-    return float(result.fun) if result.status == 0 else fallback
+    proven = -np.inf
+    if result.status in (0, 1) and result.mip_dual_bound is not None and np.isfinite(result.mip_dual_bound):
+        proven = float(result.mip_dual_bound)
+    elif result.status == 0 and not integrality.any():
+        proven = float(result.fun)
+    if result.status == 0 and np.isfinite(proven):
+        return proven
+    return max(proven, fallback)
 
 
 def milp_bounds(net: Network, box: Box, time_limit: float | None = None, mip_rel_gap: float = 1e-9) -> Box:
@@ -124,9 +143,11 @@ def milp_bounds(net: Network, box: Box, time_limit: float | None = None, mip_rel
     Exact up to solver tolerance: the MILPs are solved in float64 on the float32 weights (the
     network itself runs in float32); each bound is HiGHS's dual bound, which at optimality lies
     within HiGHS's absolute gap (1e-6, its default; scipy does not expose it) or `mip_rel_gap`
-    of the optimum, and is then padded outward by PAD * (1 + |bound|). `time_limit` (seconds)
-    applies to each of the 2 m MILPs; one stopped by it gives HiGHS's dual bound (sound, looser),
-    or CROWN's bound where HiGHS reports none (it reports none before its first incumbent).
+    of the optimum, and is then padded outward by PAD * (1 + |bound|). The big-M bounds are CROWN's
+    float32 intermediate bounds moved outward by `rounding.node_rounding_errors` (F + V) and PAD.
+    `time_limit` (seconds) applies to each of the 2 m MILPs; one stopped by it gives the tighter of
+    HiGHS's dual bound and CROWN's (each sound), CROWN's where HiGHS has none; so does any other
+    status but optimality. An infeasible encoding raises RuntimeError.
     ValueError for activations other than ReLU and LeakyReLU (Sigmoid, Tanh, a Clip after the
     leading ones).
     """
@@ -135,7 +156,7 @@ def milp_bounds(net: Network, box: Box, time_limit: float | None = None, mip_rel
         if not isinstance(activation, RELU_TYPES):
             raise ValueError(f"milp: exact bounds need piecewise-linear ReLU-type activations, "
                              f"got {type(activation).__name__}")
-    program = _program(chain)
+    program = _program(chain, _pre_activation_rounding(net, box))
     options = {"mip_rel_gap": mip_rel_gap} | ({} if time_limit is None else {"time_limit": time_limit})
     weight, bias = _float64(chain.weights[-1]), _float64(chain.biases[-1])
     crown_lower, crown_upper = _float64(chain.crown.lower), _float64(chain.crown.upper)
