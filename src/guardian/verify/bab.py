@@ -207,9 +207,12 @@ def bab_bounds(net, box: Box, rounds: int = ROUNDS, batch: int = BATCH, iteratio
     α-β steps (the root with `root_iterations`); at most 2m (1 + 2 rounds batch) subdomain bounds in all.
     With `tolerance` > 0 the searches stop once every bound is within `tolerance` × CROWN's width of that
     output of a value the network attains: each face of the box is then at most that far outside the
-    exact range (0: search until the budget is spent or no subdomain is open).
+    exact range (0: search until the budget is spent or no subdomain is open). A network with no
+    activation (affine) gets CROWN's box, its exact range.
     """
     chain = lower_network(net, box)
+    if chain.depth == 0:  # an affine network: CROWN's box, M c -+ |M| r + const, is its exact range
+        return chain.crown
     size = chain.crown.lower.shape[0]
     lower, _ = jax.vmap(lambda c: minimum_by_branching(chain, c, rounds, batch, iterations, root_iterations,
                                                        learning_rate, tolerance))(objective_rows(size))
