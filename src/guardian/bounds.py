@@ -16,8 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian.filters.base import FAULT_INCONSISTENT_STATE_SET, Decision, SafetyFilter, bound_method_code
+from guardian.nn.network import Network
 from guardian.sets import Box
 from guardian.systems.base import pad_outward
+from guardian.verify.rounding import node_rounding_errors
 
 
 class StateBounder(Protocol):
@@ -58,8 +60,13 @@ class MonotoneBounder:
     """Exact bounds for a scalar, nondecreasing estimator L: X̄ = [L(ỹ - ε), L(ỹ + ε)] ± e_x̂.
 
     `estimator` maps shape (1,) to (1,); `estimator_error` is e_x̂ >= 0 (shape (1,) or scalar).
-    The box is padded outward (`pad_outward`, 1e-6 relative): in float32, ỹ ∓ ε and L itself
-    round, and unpadded bounds missed the true state by up to 3.6e-7 under a ±ε bias.
+    In float32, ỹ ∓ ε and L itself round. For a `guardian.nn.Network` L the ends are taken one
+    float32 step outside ỹ ∓ ε (so the interval holds every real and float32 point of the ball) and
+    the box is padded by twice the bound F on L's float32 forward error there
+    (`guardian.verify.rounding.node_rounding_errors`, the bound `output_bounds` uses: L's value at an
+    end and at a point of the ball each err by at most F). For any other L, whose arithmetic is not
+    known, it is padded by `pad_outward` (1e-6 relative; unpadded bounds missed the true state by up
+    to 3.6e-7 under a ±ε bias).
     """
 
     estimator: Callable[[jax.Array], jax.Array]
@@ -71,8 +78,14 @@ class MonotoneBounder:
 
     def bounds(self, observation, eps):
         y = jnp.atleast_1d(observation)
-        lower, upper = self.estimator(y - eps), self.estimator(y + eps)
-        return pad_outward(Box.tree_unflatten(None, (lower - self.estimator_error, upper + self.estimator_error)))
+        if not isinstance(self.estimator, Network):
+            lower, upper = self.estimator(y - eps), self.estimator(y + eps)
+            return pad_outward(Box.tree_unflatten(None, (lower - self.estimator_error, upper + self.estimator_error)))
+        ball = Box.tree_unflatten(None, (jnp.nextafter(y - eps, -jnp.inf), jnp.nextafter(y + eps, jnp.inf)))
+        forward_error = 2 * node_rounding_errors(self.estimator, ball)[-1][0].reshape(-1)
+        lower = self.estimator(ball.lower) - forward_error - self.estimator_error
+        upper = self.estimator(ball.upper) + forward_error + self.estimator_error
+        return Box.tree_unflatten(None, (jnp.nextafter(lower, -jnp.inf), jnp.nextafter(upper, jnp.inf)))
 
 
 @dataclass(frozen=True, eq=False)
