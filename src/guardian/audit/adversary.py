@@ -212,8 +212,10 @@ def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon:
     """Returns one adversarial rollout's records: margins c and values V of the true filter state
     (horizon + 1,), per step intervened, assumption_2 held, covered (x_t ∈ X̄_t), clean_covered (x_t
     within e of the clean observation's estimate), faulted (horizon,), the widths of X̄_t
-    (horizon, n), and in_domain (x_t in the problem's calibration domain; True where none is stated)
-    (horizon,); `keep_premise`: the adversary keeps Theorem 1's premise where it can (`_choose`)."""
+    (horizon, n), in_domain (x_t in the problem's calibration domain; True where none is stated)
+    (horizon,), and per step the error model's cell of x_t (-1: none; 0 with one bound) and whether the
+    clean estimate was within that cell's e (`AuditProblem.error_cell`; else clean_covered);
+    `keep_premise`: the adversary keeps Theorem 1's premise where it can (`_choose`)."""
     base = problem.loop
     loop = dataclasses.replace(base, nominal=lambda x_hat, t: jnp.where(
         hostile, _hostile_nominal(problem)(x_hat, t), base.nominal(x_hat, t)))
@@ -235,8 +237,10 @@ def attempt(problem: AuditProblem, adversary: AdversaryConfig, x0, key, horizon:
         held = decision.assumption_2 == ASSUMPTION_HELD  # checked by the filter at its interventions
         clean_covered = loop.bounder.bounds(observation, 0.0).contains(x_filter)  # |L(y_t) - x_t| <= e
         in_domain = True if problem.calibration_domain is None else problem.calibration_domain.contains(x_filter)
+        cell, cell_covered = (jnp.int32(0), clean_covered) if problem.error_cell is None \
+            else problem.error_cell(observation, x_filter)
         record = (decision.intervened, held, state_set.contains(x_filter), clean_covered, decision.fault != 0,
-                  state_set.width, jnp.asarray(in_domain))
+                  state_set.width, jnp.asarray(in_domain), jnp.asarray(cell, jnp.int32), jnp.asarray(cell_covered))
         return (x_next, delta, loop.prediction(state_set, decision), key), (x, record)
 
     y0 = loop.observe(x0, key)

@@ -24,7 +24,7 @@ from guardian.audit.adversary import attempt
 from guardian.audit.families import FAMILIES, AuditSpec, build_problem
 from guardian.audit.planted import PLANTED_BUGS
 from guardian.audit.problem import AdversaryConfig, AuditProblem, campaign_keys, initial_states
-from guardian.audit.summary import summarize
+from guardian.audit.summary import error_model_report, summarize
 from guardian.executor import ExecutorConfig, add_executor_arguments, executor_from_args, map_units
 from guardian.scenarios.common import to_jsonable
 from guardian.sharding import constrain, rollout_sharding
@@ -127,7 +127,9 @@ def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | Non
 
     Where the loop's bounder states its error model's miss probability δ, the result records it
     beside the audit's clean-estimate miss rate (the steps where the unattacked estimate is more
-    than e from the true state: δ's own event, but at the closed loop's states, not the calibration's)."""
+    than e from the true state: δ's own event, but at the closed loop's states, not the calibration's);
+    where the problem names the error model's cells, per cell against its δ_c and over the steps in
+    cells against δ, with Clopper-Pearson intervals (`summary.error_model_report`)."""
     spec = AuditSpec(scenario, config=config, planted_bug=planted_bug,
                      cache_dir=None if cache_dir is None else str(cache_dir))
     _, default_horizon, default_batch = FAMILIES[scenario]
@@ -147,6 +149,9 @@ def run_audit(scenario: str, trials: int, out, seed: int = 0, horizon: int | Non
         steps = result["attempts"] * result["horizon"]
         result["error_model"] = {"miss_probability": miss_probability,
                                  "clean_estimate_miss_rate": result["clean_estimate_misses"] / steps}
+        if problem.cell_miss_probabilities and "error_cells" in result:
+            result["error_model"] = error_model_report(result["error_cells"], problem.cell_miss_probabilities, steps,
+                                                       result["clean_estimate_misses"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "audit.json").write_text(json.dumps(to_jsonable(result), indent=2))

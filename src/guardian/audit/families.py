@@ -46,6 +46,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
     if planted_bug is not None:
         safety_filter = plant_bug(safety_filter, planted_bug)
     loop = taxinet.make_loop(config, safety_filter, observe, bounder, taxinet.make_refined_bounder(config, bounder))
+    error_cell, cell_miss_probabilities = taxinet.error_cells_of(bounder)
 
     def lift(key, states):
         down_track = jax.random.uniform(key, (states.shape[0], 1), minval=0.0, maxval=1000.0)
@@ -53,7 +54,8 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
 
     return AuditProblem(loop, system, value_fn, assumptions, plant_disturbance_box(),
                         filter_state=lambda x: x[1:], lift=lift, observation_lower=0.0, observation_upper=1.0,
-                        initial_region=taxinet_camera.calibrated_region(config))
+                        initial_region=taxinet_camera.calibrated_region(config), error_cell=error_cell,
+                        cell_miss_probabilities=cell_miss_probabilities)
 
 
 def landmarks_problem(**kwargs) -> AuditProblem:

@@ -31,6 +31,9 @@ class AuditProblem:
     estimator's error bound was calibrated (outside it Theorem 1's premise x ∈ X̄ is not claimed);
     `calibration_domain` (filter-state coordinates; None: not stated) is the box of states the error
     bound was calibrated on: the audit counts the steps with x ∉ X̄ inside it and outside it apart.
+    `error_cell(observation, x_filter)` (None: one bound everywhere) returns the cell of the error
+    model that holds the true state (-1: none) and whether the clean estimate is within that cell's e,
+    the event whose probability is the cell's δ_c (`cell_miss_probabilities`, one per cell).
     """
 
     loop: ClosedLoop
@@ -45,6 +48,8 @@ class AuditProblem:
     time_span: float = 0.0
     initial_region: Box | None = None
     calibration_domain: Box | None = None
+    error_cell: Callable[[jax.Array, jax.Array], tuple] | None = None
+    cell_miss_probabilities: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -6,14 +6,16 @@ from __future__ import annotations
 import numpy as np
 
 
-def summarize(margins, values, intervened, held, covered, clean_covered, faulted, widths, in_domain=None, *,
-              hostile, keep_premise) -> dict:
+def summarize(margins, values, intervened, held, covered, clean_covered, faulted, widths, in_domain=None,
+              error_cell=None, cell_covered=None, *, hostile, keep_premise) -> dict:
     """Returns the counts of a campaign's records (`attempt`'s, stacked over attempts; `hostile`,
     `keep_premise` per attempt), with the step of each violating attempt's first violation (sorted; step
     k: c(x_k) < 0). Guarantee failures count only steps under the premise (V(x_t) >= 0,
     x_t ∈ X̄_t, no intervention or Assumption 2 held) followed by V(x_{t+1}) < 0; calibration misses
     are the steps with x_t ∉ X̄_t, on their own, split by `in_domain` (x_t in the calibration domain,
-    the premise of the error bound; None: all steps are) into those inside and outside it."""
+    the premise of the error bound; None: all steps are) into those inside and outside it. With
+    `error_cell` (the error model's cell of x_t, -1 outside every cell) and `cell_covered` (the clean
+    estimate within that cell's e), `error_cells` counts the steps and misses of each cell."""
     trials, horizon = intervened.shape
     in_domain = np.ones_like(covered, bool) if in_domain is None else np.asarray(in_domain, bool)
     in_safe_set = values[:, :-1] >= 0
@@ -49,6 +51,7 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
         "steps_outside_calibration_domain_in_safe_set": int((~in_domain & in_safe_set).sum()),
         "attempts_leaving_calibration_domain": int(np.any(~in_domain, axis=1).sum()),
         "clean_estimate_misses": int((~clean_covered).sum()),
+        **({} if error_cell is None else {"error_cells": cell_counts(error_cell, cell_covered)}),
         "fault_steps": int(faulted.sum()),
         "state_set_width": _width_summary(widths, violating),
         "hostile_nominal_attempts": int(hostile.sum()),
@@ -56,6 +59,47 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
         "by_adversary": {name: _adversary_counts(rows, violating, premise, failures, intervened, held)
                          for name, rows in (("premise_keeping", keep_premise), ("violation_seeking", ~keep_premise))},
     }
+
+
+def cell_counts(error_cell, cell_covered) -> dict:
+    """Returns, per cell of the error model that the true state visited, its steps and its clean-estimate
+    misses (the estimate more than the cell's e from the state), and the steps outside every cell."""
+    error_cell, missed = np.asarray(error_cell).reshape(-1), ~np.asarray(cell_covered, bool).reshape(-1)
+    cells = [int(c) for c in np.unique(error_cell) if c >= 0]
+    return {"steps_outside_cells": int((error_cell < 0).sum()),
+            "cells": {str(c): {"steps": int((error_cell == c).sum()), "misses": int((missed & (error_cell == c)).sum())}
+                      for c in cells}}
+
+
+def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Returns the exact (Clopper-Pearson) two-sided `confidence` interval of a binomial rate."""
+    from scipy import stats
+
+    alpha = 1.0 - confidence
+    low = 0.0 if successes == 0 else float(stats.beta.ppf(alpha / 2, successes, trials - successes + 1))
+    high = 1.0 if successes == trials else float(stats.beta.ppf(1 - alpha / 2, successes + 1, trials - successes))
+    return low, high
+
+
+def error_model_report(counts: dict, miss_probabilities, steps: int, clean_misses: int) -> dict:
+    """Returns the clean-estimate miss rate against δ: per cell (δ_c, the cell's misses over its
+    steps with the 95 % Clopper-Pearson interval, and whether δ_c lies at or above the interval's
+    lower end), over the steps in cells against δ = max δ_c, and the X̄-based clean misses over all steps."""
+    rows = {}
+    for cell, count in counts["cells"].items():
+        low, high = clopper_pearson(count["misses"], count["steps"])
+        delta = float(miss_probabilities[int(cell)])
+        rows[cell] = {**count, "rate": count["misses"] / count["steps"], "interval_95": [low, high],
+                      "miss_probability": delta, "consistent_with_miss_probability": low <= delta}
+    in_cells = sum(c["steps"] for c in counts["cells"].values())
+    misses = sum(c["misses"] for c in counts["cells"].values())
+    delta = float(max(miss_probabilities))
+    low, high = clopper_pearson(misses, in_cells) if in_cells else (0.0, 1.0)
+    return {"miss_probability": delta, "cells": rows,
+            "in_cells": {"steps": in_cells, "misses": misses, "rate": misses / in_cells if in_cells else None,
+                         "interval_95": [low, high], "consistent_with_miss_probability": low <= delta},
+            "steps_outside_cells": counts["steps_outside_cells"],
+            "clean_estimate_miss_rate": clean_misses / steps}
 
 
 def _adversary_counts(rows, violating, premise, failures, intervened, held) -> dict:
