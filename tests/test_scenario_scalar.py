@@ -16,6 +16,10 @@ def test_guardian_run_scalar(tmp_path, eps, bounds):
     lo, hi = metrics["value_function"]["one_step_invariant_set"]
     assert lo == pytest.approx(-0.9899, abs=2e-4) and hi == pytest.approx(0.9899, abs=2e-4)
     assert filters["guardian"]["step_time_ms"] > 0
+    assert filters["guardian"]["true_state_outside_state_set_steps"] == 0  # the sensor model's X̄ is exact
+    guarantee = metrics["guarantee"]  # a certified V, x₀ ∈ Ω*, no faults: the claim rests on Assumption 2
+    assert guarantee["failure_probability_bound"] == (None if guarantee["failed"] else 0.0)
+    assert [f.split(":")[0] for f in guarantee["failed"]] in ([], ["Assumption 2 at every intervention"])
     widths = metrics["state_set_width"]
     assert widths["crown"]["mean"] >= widths["exact"]["mean"] * (1 - 1e-4)  # exact is the tightest
     assert (tmp_path / "trajectories.png").stat().st_size > 10_000

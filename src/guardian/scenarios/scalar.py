@@ -23,6 +23,7 @@ from guardian import cache
 from guardian.attacks import ConstantBias
 from guardian.bounds import MonotoneBounder, PointBounder
 from guardian.filters import GuardianFilter, HJFilter, PassThrough
+from guardian.guarantee import Premise, loop_premises, statement, value_certified
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
 from guardian.reach.invariance import interval_of, one_step_invariant_mask, safe_set_mask
@@ -164,6 +165,10 @@ def trajectory_metrics(config: ScalarConfig, loop: ClosedLoop, trajectory: Traje
         extra["step_time_intervening_ms"] = step_latency(
             control_step, trajectory.perturbed_observations[k], t)["median_ms"]
     extra["assumption_2"] = assumption_2_counts(trajectory.decisions)
+    sets, true = trajectory.state_sets, states[:-1]
+    covered = (true >= np.asarray(sets.lower)) & (true <= np.asarray(sets.upper))
+    if loop.filter.uses_state_set:
+        extra["true_state_outside_state_set_steps"] = int(np.sum(~covered.all(axis=1)))
     return {
         **extra,
         "violations": int(np.sum(margins < 0)),
@@ -247,6 +252,10 @@ def run(config: ScalarConfig, out: Path, cache_dir=None) -> dict:
         "bounds": config.bounds,
         "filters": per_filter,
         "state_set_width": bounds_widths(config, trajectories["guardian"]),
+        "guarantee": statement(
+            loop_premises(per_filter["guardian"], float(value_fn.interpolate(initial_state(config))),
+                          value_certified(value_fn))
+            + [Premise("the sensor is the model y = -¼·log(4/(x + 3) - 1) + d_y", None)], 0.0, config.num_steps),
         "value_function": {**value_function_metrics(config, value_fn), "cached": cached,
                            "hash": value_fn.hash, "assumption_1": assumptions.summary(),
                            **value_function_record("scalar", value_fn)},
