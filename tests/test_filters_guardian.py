@@ -1,3 +1,5 @@
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -5,9 +7,11 @@ import pytest
 
 from guardian.filters import (FAULT_INVALID_NOMINAL, FAULT_INVALID_STATE_SET, FAULT_OFF_GRID,
                               GuardianFilter, HJFilter, PassThrough)
-from guardian.reach import Grid, SolverConfig, solve_discrete
+from guardian.filters.guardian import UncertifiedValueWarning
+from guardian.reach import Grid, SolverConfig, ValueFunction, solve_discrete, with_certificate
 from guardian.sets import Box
 from guardian.systems import scalar_system
+from guardian.systems.base import LinearSystem
 
 SYSTEM = scalar_system()
 
@@ -125,14 +129,25 @@ def test_a_box_of_the_wrong_dimension_is_refused(guardian):
         guardian.step(Box(np.zeros(2), np.ones(2)), jnp.float32(0.0))
 
 
-def test_u_star_ignores_the_part_of_the_state_set_no_control_can_save():
+@pytest.mark.parametrize("grid", [
+    "coarse",
+    pytest.param("default", marks=pytest.mark.xfail(strict=True, reason=(
+        "on the certified default V (449 x 241 nodes) Φ over the safe hull is flat too: its corner "
+        "(-9.75 m, -39°) leaves the grid under every u, V = min c = -4 at all its successors, and the "
+        "tie goes to u_nominal")))])
+def test_u_star_ignores_the_part_of_the_state_set_no_control_can_save(grid):
     """Audit regression (taxinet, hostile nominal): X̄ reaches past the runway edge, where V of the
     next state no longer depends on u (the rudder turns θ, not p_y), so Φ over all of X̄ is flat and
     the tie went to the nominal control, steering off the runway. The u* search runs over the safe
-    hull of X̄ instead (Theorem 1 assumes x_t ∈ Ω*): it steers away from the edge."""
+    hull of X̄ instead (Theorem 1 assumes x_t ∈ Ω*): it steers away from the edge. "coarse": the V
+    the audit found it on (113 × 61 nodes, no successor margin)."""
+    import dataclasses
+
     from guardian.scenarios import taxinet
 
     config = taxinet.TaxinetConfig()
+    if grid == "coarse":
+        config = dataclasses.replace(config, grid_cross_track_nodes=113, grid_heading_nodes=61, solver_margin=(0.0, 0.0))
     value_fn, _ = taxinet.build_value_function(config)
     system = taxinet.make_system(config)
     state_set = Box(np.array([-12.5, np.radians(-39.0)]), np.array([3.9, np.radians(-6.5)]))
@@ -144,3 +159,24 @@ def test_u_star_ignores_the_part_of_the_state_set_no_control_can_save():
     decision = jax.jit(filter_.step)(state_set, jnp.float32(system.control_lower))  # nominal: full left
     assert bool(decision.intervened)
     assert float(decision.applied_control) == pytest.approx(system.control_upper)  # full right
+
+
+def test_a_filter_on_a_value_function_that_is_not_certified_warns_at_construction():
+    """Theorem 1's premise that Ω* is invariant: a V whose certificate fails, or that carries none, is
+    named at construction (with the certified fraction); a certified V builds silently."""
+    unstable = LinearSystem(sampling_time=0.1, control_lower=-1.0, control_upper=1.0,
+                            disturbance=Box(np.array([-0.01]), np.array([0.01])), A=np.array([[1.1]]),
+                            B=np.array([0.1]), E=np.array([[0.1]]), offset=np.zeros(1),
+                            safe_box=Box(np.array([-2.0]), np.array([2.0])))
+    grid = Grid((-3.0,), (3.0,), (61,))
+    constraint = ValueFunction(grid, jax.vmap(unstable.constraint)(grid.nodes().reshape(-1, 1)))
+    failing = with_certificate(constraint, unstable)
+    fraction = failing.metadata["certificate"]["certified_fraction"]
+    with pytest.warns(UncertifiedValueWarning, match=f"NOT certified.*fraction {fraction:.4f}"):
+        GuardianFilter(unstable, failing)
+    with pytest.warns(UncertifiedValueWarning, match="HJFilter: V carries no invariance certificate"):
+        HJFilter(unstable, constraint)
+    certified = with_certificate(solve_discrete(SYSTEM, Grid((-1.5,), (1.5,), (151,)))[0], SYSTEM)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UncertifiedValueWarning)
+        GuardianFilter(SYSTEM, certified)

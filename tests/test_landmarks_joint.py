@@ -20,7 +20,8 @@ from guardian.sets import Box
 NODES = (9, 9)
 CONFIG = dataclasses.replace(scenario.quick(scenario.LandmarksConfig()), value_function="joint",
                              joint_grid_nodes=NODES, grid_nodes=NODES, layouts=("triangle",), num_trajectories=2,
-                             analysis_nodes=4, latency_repeats=3)
+                             analysis_nodes=4, latency_repeats=3,
+                             solver_margin=(0.0, 0.0))  # the axis V's solve the joint DP's game: no successor margin
 AXES = dataclasses.replace(CONFIG, value_function="axes")
 
 

@@ -2,6 +2,7 @@
 
 import json
 import logging
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -10,12 +11,14 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from guardian import cache
-from guardian.reach import Grid, SolverConfig, ValueFunction, certify, solve_discrete, with_certificate
+from guardian.reach import (Grid, SolverConfig, ValueFunction, certificate_record, certify, solve_discrete,
+                            uncertified_message, with_certificate)
 from guardian.scenarios.common import value_function_record
 from guardian.sets import Box
 from guardian.systems import scalar_system
 from guardian.systems.base import LinearSystem
 from guardian.systems.double_integrator import axis_system
+from guardian.systems.taxi import taxi_system
 
 SCALAR = scalar_system()
 # x⁺ = 1.1 x + 0.1 (u + d), |u| <= 1, |d| <= 0.01: from |x| > 0.99 no control stops |x| growing,
@@ -198,3 +201,63 @@ def test_a_successor_margin_makes_a_tight_axis_value_certifiable():
     assert certificate.certified and certificate.level == 0.0
     inside, inside_plain = (int((np.asarray(v.values) >= 0).sum()) for v in (robust, plain))
     assert 0.85 * inside_plain < inside < inside_plain
+
+
+def test_the_windowed_successor_minima_certify_as_the_exact_ones(axis_certificate, monkeypatch):
+    """`certify` reads each successor box's minimum from a block of nodes it fits in
+    (`min_over_small_box`); the certificate is the one `min_over_box` over the whole grid gives."""
+    value_fn, windowed = axis_certificate
+    monkeypatch.setattr(sys.modules["guardian.reach.certify"], "_window", lambda *args: None)
+    exact = certify(value_fn, AXIS, max_splits=2)
+    assert (windowed.cells_checked, windowed.cells_certified, windowed.level) == \
+        (exact.cells_checked, exact.cells_certified, exact.level)
+    for ours, theirs in ((windowed.witness_lower, exact.witness_lower), (windowed.witness_upper, exact.witness_upper),
+                         (windowed.witness_controls, exact.witness_controls)):
+        np.testing.assert_array_equal(ours, theirs)
+
+
+def test_a_successor_margin_makes_a_runway_value_certifiable_on_a_small_grid():
+    """The runway's (p_y, θ) system on 57 × 121 nodes (0.5 m × 1.5°): the plain DP's {V >= 0} fails
+    along its edge and no level certifies; inflating the successor boxes by 0.15 of a cell (the
+    scenario's default margin, in cells) certifies {V >= 0} itself, at the cost of part of Ω*."""
+    system = taxi_system()
+    grid = Grid((-14.0, -np.pi / 2), (14.0, np.pi / 2), (57, 121))
+    plain = solve_discrete(system, grid, SolverConfig(num_controls=11, tolerance=1e-4))[0]
+    margin = tuple(0.15 * h for h in grid.spacing)
+    robust, report = solve_discrete(system, grid, SolverConfig(num_controls=11, tolerance=1e-4, max_iterations=6000,
+                                                               successor_margin=margin))
+    assert report.converged
+    uncertified = certify(plain, system, 11)
+    assert not uncertified.certified and uncertified.level is None
+    certificate = certify(robust, system, 11)
+    assert certificate.certified and certificate.level == 0.0
+    inside, inside_plain = (int((np.asarray(v.values) >= 0).sum()) for v in (robust, plain))
+    assert 0.5 * inside_plain < inside < inside_plain
+
+
+def test_the_certificate_record_and_message_say_what_v_carries(constraint_only, scalar_value):
+    """metrics.json's `certificate` of a filter's V, and the warning text: none, not certified, certified."""
+    assert certificate_record(constraint_only) == {"certified": None, "certified_fraction": None,
+                                                   "cells_checked": None, "cells_certified": None, "level": None}
+    assert "no invariance certificate" in uncertified_message(constraint_only)
+    failing = with_certificate(constraint_only, UNSTABLE)
+    record = certificate_record(failing)
+    assert record["certified"] is False and 0 < record["certified_fraction"] < 1 and record["level"] > 0
+    message = uncertified_message(failing)
+    assert "NOT certified" in message and f"fraction {record['certified_fraction']:.4f}" in message
+    certified = with_certificate(scalar_value, SCALAR)
+    assert certificate_record(certified)["certified"] is True and certificate_record(certified)["level"] == 0.0
+    assert uncertified_message(certified) is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["landmarks", "taxinet"])
+def test_guardian_certify_certifies_the_default_value_functions(scenario, tmp_path):
+    """`guardian certify landmarks|taxinet` at the defaults (their successor margin): every subsystem's
+    {V >= 0} certified, level 0, exit status 0."""
+    from guardian.cli import main
+
+    assert main(["--quiet", "certify", scenario, "--out", str(tmp_path)]) == 0
+    for name, result in json.loads((tmp_path / "certificate.json").read_text())["subsystems"].items():
+        assert result["certified"] and result["level"] == 0.0 and result["certified_fraction"] == 1.0, name
+        assert result["solve_report"]["converged"] and result["omega_star_nodes"] > 0

@@ -10,7 +10,8 @@ from guardian.scenarios import taxinet, taxinet_camera, taxinet_control
 
 QUICK = taxinet.TaxinetConfig(
     num_steps=15, num_rollouts=2000, attack_iterations=5, grid_cross_track_nodes=41, grid_heading_nodes=21,
-    solver_max_iterations=150, gan_calibration_samples=2000)
+    solver_max_iterations=150, solver_margin=(0.0, 0.0),  # the plain DP: a coarse V, not certified either way
+    gan_calibration_samples=2000)
 
 
 def check_outputs(out, metrics):

@@ -21,10 +21,15 @@ grid, u* maximizes the minimum of V over the successors' part inside the grid.
 
 Other fallbacks (never a crash, never an unchecked u_nominal): an invalid X̄ (NaN, crossed bounds)
 is replaced by the whole grid; a non-finite u_nominal is never passed.
+
+Theorem 1 also assumes Ω* robustly control invariant: a filter built on a V whose certificate
+(`guardian.reach.with_certificate`, in V.metadata) does not certify {V >= 0}, or that carries none,
+warns at construction (`UncertifiedValueWarning`, with the certified fraction).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import jax
@@ -35,11 +40,16 @@ from guardian.filters.base import (
     SafetyFilter,
 )
 from guardian.reach.assumptions import AssumptionMaps
+from guardian.reach.certify import uncertified_message
 from guardian.reach.value_function import ValueFunction
 from guardian.sets import Box
 from guardian.systems.base import ControlAffineSystem
 
 TIE_TOLERANCE = 1e-6  # Φ values this close count as equal when breaking ties toward u_nominal
+
+
+class UncertifiedValueWarning(UserWarning):
+    """A filter runs on a V whose safe set {V >= 0} is not certified robustly control invariant."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,6 +61,12 @@ class GuardianFilter(SafetyFilter):
     num_controls: int = 21
     num_refine: int = 11
     assumptions: AssumptionMaps | None = None  # given, each intervention checks Assumption 2 at X̄
+
+    def __post_init__(self):
+        message = uncertified_message(self.value_fn)
+        if message is not None:
+            warnings.warn(f"{type(self).__name__}: {message}; Theorem 1's premise that Ω* is invariant is unchecked",
+                          UncertifiedValueWarning, stacklevel=3)
 
     def successors(self, state_set: Box, controls: jax.Array) -> Box:
         """Returns the enclosures f(X̄, u, D) for each of `controls` (K, m), leaves (K, n)."""

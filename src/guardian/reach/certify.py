@@ -9,8 +9,8 @@ under which every successor stays in {V >= c}:
   convex combination of the cell's nodes.
 * A box (a cell, or a part of one) is certified at level c when some control u of the lattice has
   b = min of V over `system.enclose(box, u)` >= c: the enclosure holds f(s, u, d) for every s in
-  the box and d in D, and the minimum is the interpolant's exact one (`ValueFunction.min_over_box`;
-  -inf where the enclosure leaves the grid).
+  the box and d in D, and the minimum is the interpolant's exact one (`ValueFunction.min_over_box`,
+  or `min_over_small_box` on a block of nodes the enclosure fits in; -inf where it leaves the grid).
 * A box that is not certified is bisected along every dimension, up to `max_splits` times, and is
   certified when each of its parts is. A part that misses {V >= c} needs nothing: a part lies in one
   grid cell, where the interpolant is multilinear in the part's own coordinates too (an affine
@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian.reach.solver import control_lattice, successor_boxes
+from guardian.reach.solver import control_lattice, fitting_window, successor_boxes
 from guardian.reach.value_function import ValueFunction, _corner_bits
 from guardian.sets import Box
 from guardian.systems.base import ControlAffineSystem
@@ -103,28 +103,54 @@ class _Layer:
     split: np.ndarray
 
 
-def _scorer(system: ControlAffineSystem, controls: jax.Array):
-    """Returns (value_fn, lower, upper) ↦ (b, argmax control, corner maximum) for boxes (B, n)."""
+def _scorer(system: ControlAffineSystem, controls: jax.Array, window: int | None):
+    """Returns (value_fn, lower, upper) ↦ (b, argmax control, corner maximum, every minimum exact) for
+    boxes (B, n): the successor minima from `ValueFunction.min_over_small_box` with `window` cells per
+    dimension (exact where the successor box fits; the last output says whether all did), or from
+    `min_over_box` for window None."""
+    def box_min(value_fn, box):
+        if window is None:
+            return value_fn.min_over_box(box), jnp.asarray(True)
+        return value_fn.min_over_small_box(box, window)
+
     @jax.jit
     def score(value_fn, lower, upper):
-        minima = jax.vmap(value_fn.min_over_boxes)(successor_boxes(system, Box.tree_unflatten(None, (lower, upper)), controls))
+        successors = successor_boxes(system, Box.tree_unflatten(None, (lower, upper)), controls)
+        minima, fits = jax.vmap(jax.vmap(lambda lo, hi: box_min(value_fn, Box.tree_unflatten(None, (lo, hi)))))(
+            successors.lower, successors.upper)
         corners = jax.vmap(lambda lo, hi: Box.tree_unflatten(None, (lo, hi)).vertices())(lower, upper)
         top = jnp.max(jax.vmap(jax.vmap(value_fn._interpolate_inside))(corners), axis=1)
-        return jnp.max(minima, axis=1), controls[jnp.argmax(minima, axis=1)], top
+        return jnp.max(minima, axis=1), controls[jnp.argmax(minima, axis=1)], top, jnp.all(fits)
     return score
 
 
-def _score_all(score, value_fn, lower, upper):
-    """Returns `score` over every box in chunks of CHUNK (padded), as numpy arrays."""
+def _score_all(scores, value_fn, lower, upper):
+    """Returns (b, control, corner maximum) of every box as numpy arrays, in chunks of CHUNK (padded):
+    `scores` = (windowed scorer, exact scorer), the exact one for a chunk where a successor box does
+    not fit the window."""
+    windowed, exact = scores
     chunk = np.zeros((CHUNK, lower.shape[1]), np.float32)
-    shapes = jax.eval_shape(score, value_fn, chunk, chunk)
+    shapes = jax.eval_shape(exact, value_fn, chunk, chunk)[:3]
     parts = [[np.zeros((0,) + r.shape[1:], r.dtype) for r in shapes]]  # so that no boxes give empty arrays
     for start in range(0, lower.shape[0], CHUNK):
         lo, hi = lower[start:start + CHUNK], upper[start:start + CHUNK]
         pad = CHUNK - lo.shape[0]
         lo, hi = (np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) for a in (lo, hi))
-        parts.append([np.asarray(r)[:CHUNK - pad] for r in score(value_fn, lo, hi)])
+        *result, fits = windowed(value_fn, lo, hi)
+        if not bool(fits):
+            *result, _ = exact(value_fn, lo, hi)
+        parts.append([np.asarray(r)[:CHUNK - pad] for r in result])
     return [np.concatenate(p) for p in zip(*parts)]
+
+
+def _window(system: ControlAffineSystem, value_fn: ValueFunction, controls, lower, upper) -> int | None:
+    """Returns the cells per dimension that the successor boxes of the boxes (N, n) span (their
+    `fitting_window`), or None where reading that block would cost more than `min_over_box`."""
+    if lower.shape[0] == 0:
+        return None
+    boxes = successor_boxes(system, Box.tree_unflatten(None, (jnp.asarray(lower), jnp.asarray(upper))), controls)
+    window = fitting_window(value_fn.grid, value_fn.values, boxes)
+    return window if window + 2 < min(value_fn.grid.shape) else None
 
 
 def _cells(value_fn: ValueFunction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -247,8 +273,11 @@ def certify(value_fn: ValueFunction, system: ControlAffineSystem, num_controls: 
     start = time.perf_counter()
     lower, upper, top = _cells(value_fn)
     meets = top >= 0
-    score = _scorer(system, control_lattice(system, num_controls))
-    layers = _build_layers(score, value_fn, lower[meets], upper[meets], top[meets], max_splits)
+    controls = control_lattice(system, num_controls)
+    window = _window(system, value_fn, controls, lower[meets], upper[meets])
+    exact = _scorer(system, controls, None)
+    scores = (exact if window is None else _scorer(system, controls, window), exact)
+    layers = _build_layers(scores, value_fn, lower[meets], upper[meets], top[meets], max_splits)
     failing_at_zero = _fails(layers, 0.0)
     max_value = float(np.max(np.asarray(value_fn.values)))
     level = _smallest_level(_failing_levels(layers), _tolerance(value_fn))
@@ -270,3 +299,28 @@ def with_certificate(value_fn: ValueFunction, system: ControlAffineSystem, num_c
     certificate = certify(value_fn, system, num_controls, max_splits)
     return ValueFunction(value_fn.grid, value_fn.values, value_fn.config,
                          {**value_fn.metadata, "certificate": certificate.summary()})
+
+
+def certificate_record(value_fn: ValueFunction) -> dict:
+    """Returns what V's certificate (metadata["certificate"]) says, for metrics.json: certified (None
+    without a certificate), certified fraction, cells checked and certified, level c."""
+    summary = value_fn.metadata.get("certificate")
+    if summary is None:
+        return {"certified": None, "certified_fraction": None, "cells_checked": None, "cells_certified": None,
+                "level": None}
+    return {key: summary[key] for key in ("certified", "certified_fraction", "cells_checked", "cells_certified",
+                                          "level")}
+
+
+def uncertified_message(value_fn: ValueFunction) -> str | None:
+    """Returns why Theorem 1's premise that {V >= 0} is robustly control invariant is not checked for
+    V (no certificate, or one that does not certify), or None where V's certificate certifies it."""
+    record = certificate_record(value_fn)
+    if record["certified"] is None:
+        return "V carries no invariance certificate (guardian.reach.with_certificate checks {V >= 0})"
+    if record["certified"]:
+        return None
+    level = "no level c certifies" if record["level"] is None else f"{{V >= {record['level']:.4g}}} certifies"
+    return (f"{{V >= 0}} is NOT certified robustly control invariant: {record['cells_certified']} of "
+            f"{record['cells_checked']} cells meeting it certified (fraction {record['certified_fraction']:.4f}); "
+            f"{level}")

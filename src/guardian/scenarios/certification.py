@@ -4,10 +4,13 @@ Per scenario, the subsystems its filters run on — scalar (x), landmarks (one p
 and (p_y, v_y)), taxinet ((p_y, θ)) — each with the V it filters with (from the artefact cache, or
 built) and its DP's control lattice. `certify_scenario` certifies each at the scenario's default
 config, and certifies V - c again where {V >= 0} fails but a level c > 0 certifies (the V a filter
-would then run on).
+would then run on). The landmark and runway defaults solve their DP with a successor margin
+(`solver_margin`, 0.15 of a grid cell), which certifies {V >= 0} itself (level 0).
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from guardian.reach.certify import certify
 
@@ -37,14 +40,18 @@ def subsystems(scenario: str, cache_dir=None) -> dict:
 
 
 def certify_scenario(scenario: str, cache_dir=None, max_splits: int = 3) -> dict:
-    """Returns, per subsystem, the Certificate's summary, V's solve report, and whether V - c
-    certifies at level 0 (None where c is 0 or no level certifies)."""
+    """Returns, per subsystem, the Certificate's summary, V's solve report, grid, successor margin (the
+    config's `solver_margin`) and nodes in Ω* = {V >= 0}, and whether V - c certifies at level 0 (None
+    where c is 0 or no level certifies)."""
     results = {}
     for name, (system, value_fn, num_controls) in subsystems(scenario, cache_dir).items():
         certificate = certify(value_fn, system, num_controls, max_splits)
         shifted = None
         if certificate.level not in (None, 0.0):
             shifted = certify(value_fn.shifted(-certificate.level), system, num_controls, max_splits).certified
+        values = np.asarray(value_fn.values)
         results[name] = {**certificate.summary(), "shifted_value_certified": shifted,
-                         "solve_report": value_fn.metadata.get("solve_report")}
+                         "solve_report": value_fn.metadata.get("solve_report"), "grid": list(value_fn.grid.shape),
+                         "successor_margin": value_fn.config.get("solver_margin"),
+                         "omega_star_nodes": int(np.sum(values >= 0)), "grid_nodes": int(values.size)}
     return results

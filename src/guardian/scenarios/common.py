@@ -69,18 +69,17 @@ def write_run_files(out: Path, config, metrics: dict) -> None:
 
 def value_function_record(name: str, value_fn) -> dict:
     """Returns V's solve report and invariance certificate (from its metadata) for metrics.json,
-    logging a warning where the DP did not converge or {V >= 0} is not certified invariant."""
+    logging a warning where the DP did not converge or {V >= 0} is not certified invariant
+    (`guardian.reach.uncertified_message`)."""
+    from guardian.reach.certify import uncertified_message
+
     solve, certificate = value_fn.metadata.get("solve_report"), value_fn.metadata.get("certificate")
     if solve is not None and not solve["converged"]:
         log.warning("%s: the DP did not converge (%d iterations, residual %.3g)", name, solve["iterations"],
                     solve["residual"])
-    if certificate is None:
-        log.warning("%s: V carries no invariance certificate", name)
-    elif not certificate["certified"]:
-        log.warning("%s: {V >= 0} is NOT certified robustly control invariant: %d of %d cells meeting it "
-                    "have no certifying control (certified fraction %.4f); smallest certified level c: %s",
-                    name, certificate["cells_uncertified"], certificate["cells_checked"],
-                    certificate["certified_fraction"], certificate["level"])
+    message = uncertified_message(value_fn)
+    if message is not None:
+        log.warning("%s: %s", name, message)
     return {"solve_report": solve, "certificate": certificate}
 
 

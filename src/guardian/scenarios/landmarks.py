@@ -49,6 +49,7 @@ from guardian.nn.calibrate import CONFIDENCE
 from guardian.range_sensor import landmarks, layout_spec, ranges
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
+from guardian.reach.certify import certificate_record
 from guardian.scenarios.common import add_bound_arguments, bound_options, refine_budget, write_run_files
 from guardian.scenarios.landmarks_analysis import panel_metrics, plot, vulnerability_maps
 from guardian.scenarios.landmarks_domain import (MODES as CALIBRATION_DOMAIN_MODES, cache_key, constrained,
@@ -109,6 +110,9 @@ class LandmarksConfig:
     grid_nodes: tuple[int, int] = (61, 61)  # 0.2 m × 0.2 m/s
     num_controls: int = 21
     solver_tolerance: float = 1e-4
+    # "axes": each axis's DP inflates its successor boxes by (m, m/s) on each side (SolverConfig.successor_margin;
+    # 0.15 of a cell), so that `guardian certify landmarks` certifies {V >= 0}
+    solver_margin: tuple[float, float] = (0.03, 0.03)
     value_function: str = "axes"  # "axes": a 2-D V and a scalar filter per axis; "joint": one 4-D V, the 2-input filter
     joint_grid_nodes: tuple[int, int] = (17, 17)  # "joint": (positions, velocities) per axis: 0.75 m × 0.75 m/s, 17⁴ nodes
     joint_num_controls: int = 5  # "joint": per input, of the DP's and the filter's coarse 5² control lattice
@@ -136,7 +140,7 @@ class LandmarksConfig:
         """Returns the part of the config that determines one axis's V (the cache key)."""
         keys = ["sampling_time", "control_bound", "disturbance_bound", "safe_lower", "safe_upper",
                 "position_grid_lower", "position_grid_upper", "velocity_grid_bound", "grid_nodes",
-                "num_controls", "solver_tolerance"]
+                "num_controls", "solver_tolerance", "solver_margin"]
         return {"system": "double_integrator_axis", **{k: getattr(self, k) for k in keys}}
 
     def training_config(self, layout: str) -> TrainingConfig:
@@ -190,7 +194,8 @@ def build_value_functions(config: LandmarksConfig, cache_dir=None) -> tuple[list
         raise ValueError(f"landmarks: value_function must be one of {VALUE_FUNCTION_KINDS}, got {config.value_function!r}")
     grid = Grid((config.position_grid_lower, -config.velocity_grid_bound),
                 (config.position_grid_upper, config.velocity_grid_bound), config.grid_nodes)
-    solver = SolverConfig(num_controls=config.num_controls, tolerance=config.solver_tolerance)
+    solver = SolverConfig(num_controls=config.num_controls, tolerance=config.solver_tolerance,
+                          successor_margin=tuple(config.solver_margin))
     value_fns, cached = [], []
     for axis in value_systems(config, cache_dir):
         build = lambda axis=axis: with_certificate(solve_discrete(axis, grid, solver)[0], axis, solver.num_controls)
@@ -403,6 +408,7 @@ def run(config: LandmarksConfig, out: Path, cache_dir=None) -> dict:
             trajectories[(layout, filter_name)] = rollout(z0s, keys, config.num_steps)
             panels[f"{layout}/{filter_name}"] = panel_metrics(config, make_plant(config), loop,
                                                               trajectories[(layout, filter_name)], started_inside)
+            panels[f"{layout}/{filter_name}"]["certificate"] = [certificate_record(v) for v in value_fns]  # its V's
             if filter_name == "guardian":
                 guarantees[layout] = run_guarantee(config, panels[f"{layout}/guardian"], value_fns, x0,
                                                    trajectories[(layout, "guardian")], metadata)

@@ -36,6 +36,7 @@ from guardian import cache, nn
 from guardian.filters import GuardianFilter, PassThrough
 from guardian.reach import Grid, SolverConfig, solve_discrete, with_certificate
 from guardian.reach.assumptions import assumption_maps
+from guardian.reach.certify import certificate_record
 from guardian.scenarios.common import (add_bound_arguments, bound_options, refine_budget, value_function_record,
                                       write_run_files)
 from guardian.scenarios.taxinet_report import plot, state_sets_along, trajectory_metrics
@@ -71,11 +72,14 @@ class TaxinetConfig:
     initial_state: tuple[float, float, float] = (200.0, -5.0, 0.0)  # [p_x m, p_y m, θ deg]
     num_steps: int = 150
     grid_cross_track: float = 14.0
-    grid_cross_track_nodes: int = 113
-    grid_heading_nodes: int = 61
+    # V's grid (0.0625 m × 0.75°) and DP, whose successor boxes are inflated by `solver_margin` (m, deg) on
+    # each side (SolverConfig.successor_margin; 0.15 of a cell), so that `guardian certify taxinet` certifies {V >= 0}
+    grid_cross_track_nodes: int = 449
+    grid_heading_nodes: int = 241
     solver_controls: int = 11
     solver_tolerance: float = 1e-4
     solver_max_iterations: int = 2000
+    solver_margin: tuple[float, float] = (0.009375, 0.1125)
     filter_controls: int = 21
     filter_refine: int = 11
     num_rollouts: int = 100_000
@@ -120,7 +124,7 @@ class TaxinetConfig:
     def value_function_config(self) -> dict:
         """Returns the part of the config that determines V (the cache key)."""
         keys = ["grid_cross_track", "grid_cross_track_nodes", "grid_heading_nodes", "solver_controls",
-                "solver_tolerance", "solver_max_iterations", "heading_limit"]
+                "solver_tolerance", "solver_max_iterations", "solver_margin", "heading_limit"]
         return {"system": "taxi", **{k: getattr(self, k) for k in keys}}
 
 
@@ -135,7 +139,8 @@ def build_value_function(config: TaxinetConfig, cache_dir=None):
     grid = Grid((-config.grid_cross_track, -math.pi / 2), (config.grid_cross_track, math.pi / 2),
                 (config.grid_cross_track_nodes, config.grid_heading_nodes))
     solver = SolverConfig(num_controls=config.solver_controls, tolerance=config.solver_tolerance,
-                          max_iterations=config.solver_max_iterations)
+                          max_iterations=config.solver_max_iterations,
+                          successor_margin=(config.solver_margin[0], math.radians(config.solver_margin[1])))
     system = make_system(config)
     build = lambda: with_certificate(solve_discrete(system, grid, solver)[0], system, solver.num_controls)
     return cache.cached_value_function("taxi", config.value_function_config(), build, cache_dir)
@@ -256,6 +261,7 @@ def run(config: TaxinetConfig, out: Path, cache_dir=None) -> dict:
         per_filter[name], monte_carlo = trajectory_metrics(config, loop, trajectory, state_sets, keys[2 * k + 1],
                                                            value_fn)
         runs[name] = {"trajectory": trajectory, "state_sets": state_sets, "monte_carlo": monte_carlo}
+    per_filter["guardian"]["certificate"] = certificate_record(value_fn)  # of the V GUARDIAN runs on
     metrics = {
         "scenario": "taxinet",
         "camera": config.camera,
