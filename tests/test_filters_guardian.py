@@ -131,10 +131,7 @@ def test_a_box_of_the_wrong_dimension_is_refused(guardian):
 
 @pytest.mark.parametrize("grid", [
     "coarse",
-    pytest.param("default", marks=[pytest.mark.slow, pytest.mark.xfail(strict=True, reason=(
-        "on the certified default V (449 x 241 nodes) Φ over the safe hull is flat too: its corner "
-        "(-9.75 m, -39°) leaves the grid under every u, V = min c = -4 at all its successors, and the "
-        "tie goes to u_nominal"))])])
+    pytest.param("default", marks=pytest.mark.slow)])
 def test_u_star_ignores_the_part_of_the_state_set_no_control_can_save(grid):
     """Audit regression (taxinet, hostile nominal): X̄ reaches past the runway edge, where V of the
     next state no longer depends on u (the rudder turns θ, not p_y), so Φ over all of X̄ is flat and

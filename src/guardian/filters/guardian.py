@@ -85,9 +85,10 @@ class GuardianFilter(SafetyFilter):
         """Returns (control, Φ) maximizing Φ over `controls` (K, m).
 
         Ties are broken toward u_nominal (Euclidean distance), except where X̄ leaves the grid
-        (`off_grid`): there Φ often cannot tell controls apart, and the tie goes to the control
-        whose successor box has the highest V at its centre (the most conservative choice), then
-        toward u_nominal. Where every successor box leaves the grid (all Φ = -inf), the score is
+        (`off_grid`) or no control reaches Φ >= 0: there Φ often cannot tell controls apart (the
+        same corner of X̄ is lost under every control), and the tie goes to the control whose
+        successor box has the highest V at its centre (the most conservative choice), then toward
+        u_nominal. Where every successor box leaves the grid (all Φ = -inf), the score is
         the minimum of V over the successors' part inside the grid instead.
         """
         phis = self.phis(state_set, controls)
@@ -97,7 +98,8 @@ class GuardianFilter(SafetyFilter):
                              lambda: self.value_fn.min_over_boxes(inside))
         near_best = score >= jnp.max(score) - TIE_TOLERANCE
         centre_value = jax.vmap(lambda b: self.value_fn.interpolate(b.center))(inside)
-        second = jnp.where(near_best, jnp.where(off_grid, centre_value, 0.0), -jnp.inf)
+        by_centre = off_grid | (jnp.max(score) < 0.0)
+        second = jnp.where(near_best, jnp.where(by_centre, centre_value, 0.0), -jnp.inf)
         near_second = second >= jnp.max(second) - TIE_TOLERANCE
         offset = controls - u_nominal
         distance = jnp.where(near_second, jnp.sqrt(jnp.sum(offset * offset, axis=-1)), jnp.inf)
