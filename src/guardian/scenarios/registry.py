@@ -37,11 +37,13 @@ def scenario_summary(name: str) -> str:
 
 
 def config_class(module):
-    """Returns the scenario's config dataclass (the module's only dataclass named *Config)."""
+    """Returns the scenario's config dataclass: the only dataclass named *Config that the module defines, or
+    that its companion module `<module>_config` defines (a scenario of several modules keeps it there)."""
+    homes = (module.__name__, f"{module.__name__}_config")
     classes = [v for k, v in vars(module).items()
-               if k.endswith("Config") and dataclasses.is_dataclass(v) and v.__module__ == module.__name__]
+               if k.endswith("Config") and dataclasses.is_dataclass(v) and v.__module__ in homes]
     if len(classes) != 1:
-        raise RuntimeError(f"{module.__name__} must define exactly one *Config dataclass")
+        raise RuntimeError(f"{module.__name__} must define (or import from {homes[1]}) exactly one *Config dataclass")
     return classes[0]
 
 

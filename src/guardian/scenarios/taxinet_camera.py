@@ -26,7 +26,7 @@ from guardian.sensors.sensor_model import SensorModel
 from guardian.sets import Box
 
 if TYPE_CHECKING:
-    from guardian.scenarios.taxinet import TaxinetConfig
+    from guardian.scenarios.taxinet_config import TaxinetConfig
 
 DEVELOPMENT_MODELS_DIR = Path(__file__).resolve().parents[3] / ".." / "shared" / "models"  # beside a checkout
 DEGREES_TO_RADIANS = np.array([1.0, math.pi / 180.0], dtype=np.float32)

@@ -25,7 +25,7 @@ from guardian.systems.taxi import rudder_to_control
 from guardian.verify import crown_bounds
 
 if TYPE_CHECKING:
-    from guardian.scenarios.taxinet import TaxinetConfig
+    from guardian.scenarios.taxinet_config import TaxinetConfig
 
 CROSS_TRACK_GAIN, HEADING_GAIN = 0.74, 0.44  # nominal rudder gains: degrees per m, per degree
 ATTACKS = ("state-target", "rudder-target")

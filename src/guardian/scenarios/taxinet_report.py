@@ -18,7 +18,8 @@ from guardian.sim import ClosedLoop, Trajectory
 from guardian.systems.taxi import control_to_rudder, taxi_system
 
 if TYPE_CHECKING:
-    from guardian.scenarios.taxinet import HeadingInRadians, TaxinetConfig
+    from guardian.scenarios.taxinet_camera import HeadingInRadians
+    from guardian.scenarios.taxinet_config import TaxinetConfig
 
 
 def state_sets_along(bounder: HeadingInRadians, trajectory: Trajectory, eps: float) -> Box:
