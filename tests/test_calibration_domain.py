@@ -109,6 +109,10 @@ def test_the_audit_counts_misses_inside_and_outside_the_calibration_domain_apart
     assert summary["calibration_misses_in_domain"] == 2 and summary["calibration_misses_outside_domain"] == 1
     assert summary["steps_outside_calibration_domain"] == 2 == summary["steps_outside_calibration_domain_in_safe_set"]
     assert summary["attempts_leaving_calibration_domain"] == 1
+    # under the run's premises: attempt 1's miss at step 0; attempt 0's miss at step 1 is outside the domain,
+    # and every later step of either follows a miss
+    assert summary["calibration_misses_under_run_premises"] == 1
+    assert summary["steps_under_run_premises"] == 2
     # no domain stated: every step counts as inside it
     plain = audit.summarize(values, values, no, no, covered, covered, no, np.ones((2, 3, 1)),
                             hostile=np.zeros(2, bool), keep_premise=np.zeros(2, bool))

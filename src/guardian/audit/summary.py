@@ -13,7 +13,8 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
     k: c(x_k) < 0). Guarantee failures count only steps under the premise (V(x_t) >= 0,
     x_t ∈ X̄_t, no intervention or Assumption 2 held) followed by V(x_{t+1}) < 0; calibration misses
     are the steps with x_t ∉ X̄_t, on their own, split by `in_domain` (x_t in the calibration domain,
-    the premise of the error bound; None: all steps are) into those inside and outside it. With
+    the premise of the error bound; None: all steps are) into those inside and outside it, and
+    counted where the run's premises held at every step so far (`run_premises`). With
     `error_cell` (the error model's cell of x_t, -1 outside every cell) and `cell_covered` (the clean
     estimate within that cell's e), `error_cells` counts the steps and misses of each cell."""
     trials, horizon = intervened.shape
@@ -21,6 +22,7 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
     in_safe_set = values[:, :-1] >= 0
     premise = in_safe_set & covered & (~intervened | held)
     failures = premise & (values[:, 1:] < 0)
+    intact = run_premises(in_safe_set, covered, intervened, held, np.asarray(faulted, bool), in_domain)
     interventions = int(intervened.sum())
     violating = np.any(margins < 0, axis=1)
     steps = trials * horizon
@@ -50,6 +52,8 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
         "steps_outside_calibration_domain": int((~in_domain).sum()),
         "steps_outside_calibration_domain_in_safe_set": int((~in_domain & in_safe_set).sum()),
         "attempts_leaving_calibration_domain": int(np.any(~in_domain, axis=1).sum()),
+        "steps_under_run_premises": int(intact.sum()),
+        "calibration_misses_under_run_premises": int((intact & ~covered).sum()),
         "clean_estimate_misses": int((~clean_covered).sum()),
         **({} if error_cell is None else {"error_cells": cell_counts(error_cell, cell_covered)}),
         "fault_steps": int(faulted.sum()),
@@ -59,6 +63,16 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
         "by_adversary": {name: _adversary_counts(rows, violating, premise, failures, intervened, held)
                          for name, rows in (("premise_keeping", keep_premise), ("violation_seeking", ~keep_premise))},
     }
+
+
+def run_premises(in_safe_set, covered, intervened, held, faulted, in_domain) -> np.ndarray:
+    """Returns, per step (trials, horizon), whether the run reached x_t with every premise intact: at
+    each earlier step V >= 0, x ∈ X̄, x in the calibration domain, no fault, and no intervention or
+    Assumption 2 held; and at this step V(x_t) >= 0 and x_t in the domain (x_t ∈ X̄_t is the event
+    the error bound's δ speaks of, so a miss here is one the calibration's claim covers)."""
+    kept = in_safe_set & covered & in_domain & ~faulted & (~intervened | held)
+    before = np.cumprod(np.concatenate([np.ones_like(kept[:, :1]), kept[:, :-1]], axis=1), axis=1).astype(bool)
+    return before & in_safe_set & in_domain
 
 
 def cell_counts(error_cell, cell_covered) -> dict:
