@@ -182,10 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="run the benchmark suite")
     bench.add_argument("--out", default="out/bench")
     bench.add_argument("--quick", action="store_true", help="fewer repeats, smaller grids")
-    bench.add_argument("--only", choices=["verification-methods", "control-inputs", "landmarks-joint", "camera-model"],
+    bench.add_argument("--only", choices=["verification-methods", "control-inputs", "eager-calls", "landmarks-joint",
+                                                "camera-model"],
                        default=None,
                        help="run one table alone: the verification methods' tightness and speed on the runway "
-                            "networks, the filter step's latency for m = 1, 2, 3 control inputs, or the landmark "
+                            "networks, the filter step's latency for m = 1, 2, 3 control inputs, the entry points called "
+                            "outside jax.jit (output_bounds, GuardianFilter.step), or the landmark "
                             "scenario with one joint V vs a V per axis (both layouts, HJ and GUARDIAN), or the runway's "
                             "step with X̄ from the camera model vs CROWN's (not in the whole suite)")
     bench.set_defaults(handler=_bench)

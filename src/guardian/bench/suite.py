@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from guardian.bench import camera, controls, landmarks, verification
+from guardian.bench import camera, controls, eager, landmarks, verification
 from guardian.bench.latency import landmarks_latency, scalar_latency, taxinet_latency
 from guardian.bench.phi import taxi_comparison
 from guardian.bench.scaling import crown_scaling, fitted_growth, grid_scaling, plot_scaling, solver_comparison
@@ -72,13 +72,14 @@ def markdown_table(results: dict) -> str:
               f"the grid's side, not its number of nodes); "
               f"CROWN latency ∝ parameters^{growth['crown_vs_parameters']:.2f}.", "", "![scaling](scaling.png)"]
     return "\n".join(lines + verification.markdown(results["verification_methods"])
-                     + controls.markdown(results["control_inputs"])
+                     + controls.markdown(results["control_inputs"]) + eager.markdown(results["eager_calls"])
                      + (landmarks.markdown(results["landmarks_joint"]) if "landmarks_joint" in results else [])
                      + [""])
 
 
 def run(out: Path, quick: bool = False, only: str | None = None) -> dict:
-    """Runs the whole suite (or only its "verification-methods", "control-inputs", "landmarks-joint" or "camera-model"
+    """Runs the whole suite (or only its "verification-methods", "control-inputs", "eager-calls", "landmarks-joint" or
+    "camera-model"
     table);
     writes bench.json, scaling.png and performance.md into `out` (<table>.json and .md for a table alone)."""
     out = Path(out)
@@ -87,7 +88,8 @@ def run(out: Path, quick: bool = False, only: str | None = None) -> dict:
     results = {"environment": environment(), "quick": quick}
     tables = {"landmarks-joint": (lambda: landmarks.run(out, quick), landmarks.markdown),
               "control-inputs": (lambda: controls.run(repeats), controls.markdown),
-              "verification-methods": (lambda: verification.run(num=20 if quick else 100), verification.markdown)}
+              "verification-methods": (lambda: verification.run(num=20 if quick else 100), verification.markdown),
+              "eager-calls": (lambda: eager.run(repeats=10 if quick else 50), eager.markdown)}
     if only == "camera-model":  # named only: it needs the published pair and builds its cell table if not cached
         tables = {only: (camera.run, camera.markdown)}
     if quick and only is None:  # the joint V is a 4-D solve of minutes and gigabytes

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from guardian.compiled import compiled_method
 from guardian.filters.base import (
     ASSUMPTION_FAILED, ASSUMPTION_HELD, ASSUMPTION_NOT_CHECKED, FAULT_INVALID_NOMINAL, FAULT_INVALID_STATE_SET, FAULT_NONE, FAULT_OFF_GRID, Decision,
     SafetyFilter,
@@ -77,6 +78,7 @@ class GuardianFilter(SafetyFilter):
         lower bound on min V(f(s, u, d)) over s ∈ X̄, d ∈ D (-inf where f(X̄, u, D) leaves the grid)."""
         return self.value_fn.min_over_boxes(self.successors(state_set, controls))
 
+    @compiled_method
     def phi(self, state_set: Box, u: jax.Array) -> jax.Array:
         """Returns Φ(X̄, u) for one control (shape (m,), or a scalar for m = 1; see `phis`)."""
         return self.phis(state_set, self.system.as_controls(u))[0]
@@ -130,8 +132,9 @@ class GuardianFilter(SafetyFilter):
         u_star, _ = self._best(state_set, candidates, u_nominal, off_grid)
         return u_star.reshape(control_shape)
 
+    @compiled_method
     def step(self, state_set: Box, u_nominal: jax.Array) -> Decision:
-        """Returns the Decision: u_nominal if Φ(X̄, u_nominal) >= 0 (also for an X̄ partly off the
+        """Returns the Decision (compiled on the first eager call, `guardian.compiled`): u_nominal if Φ(X̄, u_nominal) >= 0 (also for an X̄ partly off the
         grid), else u* (argmax Φ over the safe hull of X̄, where Assumption 2 is checked given
         `assumptions`), with FAULT_OFF_GRID where it intervened on an X̄ that leaves the grid.
 

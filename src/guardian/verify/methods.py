@@ -20,6 +20,7 @@ joins, max pooling).
 
 from __future__ import annotations
 
+from guardian.compiled import compiled_function
 from guardian.sets import Box
 from guardian.verify.alpha_crown import alpha_crown_bounds
 from guardian.verify.bab import bab_bounds
@@ -34,9 +35,22 @@ METHODS = {"ibp": ibp_bounds, "crown": crown_bounds, "alpha-crown": alpha_crown_
 JITTABLE_METHODS = ("ibp", "crown", "alpha-crown", "bab", "forward")
 
 
+def _padded_bounds(net, box: Box, method: str, **budget) -> Box:
+    """Returns the `method` box padded by `rounding_error`."""
+    return pad_for_rounding(net, box, METHODS[method](net, box, **budget))
+
+
+_compiled_bounds = compiled_function(_padded_bounds)
+
+
 def output_bounds(net, box: Box, method: str = "crown", **budget) -> Box:
     """Returns the `method` box of the flattened outputs (m,) of `net` over the flattened input box (n,), padded by
-    `rounding_error` (it holds `net(x)` in float32 and in real arithmetic for every x of the box)."""
+    `rounding_error` (it holds `net(x)` in float32 and in real arithmetic for every x of the box).
+
+    Called outside `jax.jit`, a jit-able method compiles on first use and reuses the program for the same
+    method, budget, network structure and shapes (`guardian.compiled`); inside a trace it is inlined."""
     if method not in METHODS:
         raise ValueError(f"output_bounds: method must be one of {sorted(METHODS)}, got {method!r}")
-    return pad_for_rounding(net, box, METHODS[method](net, box, **budget))
+    if method in JITTABLE_METHODS:
+        return _compiled_bounds(net, box, method=method, **budget)
+    return _padded_bounds(net, box, method, **budget)
