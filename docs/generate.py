@@ -50,6 +50,7 @@ ARTEFACTS = {
     "audits/taxinet_camera_model_1000x150.json":
         "guardian audit taxinet --trials 1000 --config configs/taxinet_camera_model.toml --out out/audit",
     "bench.json": "guardian bench --out out/bench",
+    "eager_calls.json": "guardian bench --only eager-calls --quick --out out/bench",
 }
 
 Load = Callable[[str], dict]
@@ -342,6 +343,17 @@ def render_latency(load: Load) -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_eager_calls(load: Load) -> str:
+    """Returns the entry points' direct-call times from docs/eager_calls.json (`guardian bench --only eager-calls`)."""
+    data = load("eager_calls.json")
+    lines = ["| entry point | first call ms | second call ms | jitted ms | second / jitted |",
+             "| --- | --- | --- | --- | --- |"]
+    lines += [f"| {r['entry_point']} | {r['first_call_ms']:.0f} | {ms(r['second_call_ms'])} | {ms(r['jitted_ms'])} | "
+              f"{r['second_over_jitted']:.2f} |" for r in data["eager_calls"]]
+    lines += ["", f"`{command_of('eager_calls.json')}` ([eager_calls.json](eager_calls.json), {machine(data)})."]
+    return "\n".join(lines) + "\n"
+
+
 # ---------------------------------------------------------------- audits (docs/audits/*.json)
 
 AUDITS = ("audits/taxinet_default_10000x30.json", "audits/taxinet_alpha_crown_refine_10000x30.json",
@@ -419,6 +431,7 @@ BLOCKS: dict[str, Block] = {
     "cbf": Block((CBF,), render_cbf),
     "cbf-sweep": Block((CBF_SWEEP,), render_cbf_sweep),
     "latency": Block(("bench.json",), render_latency),
+    "eager-calls": Block(("eager_calls.json",), render_eager_calls),
     "audits": Block(AUDITS, render_audits),
     "premises": Block(PREMISE_RUNS, render_premises),
     "faults": Block((), render_faults),
