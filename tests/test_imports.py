@@ -85,3 +85,23 @@ def test_no_import_cycle_in_the_package():
     graph = import_graph()
     assert "guardian.cli" in graph and graph["guardian.cli"]  # the walk sees the package
     assert cycles(graph) == []
+
+
+def test_every_import_the_documentation_shows_works():
+    """What README.md and docs/ import, from where they say (the public API is where the pages put it)."""
+    import importlib
+    import re
+
+    root = PACKAGE.parents[1]
+    pages = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    statements = {m.group(0) for page in pages if page.is_file()
+                  for m in re.finditer(r"^from (guardian[\w.]*) import ([\w, ]+)$", page.read_text(), re.M)}
+    assert len(statements) >= 5
+    for statement in statements:
+        module, names = re.match(r"from (\S+) import (.+)", statement).groups()
+        imported = importlib.import_module(module)
+        for name in (n.strip() for n in names.split(",")):
+            assert hasattr(imported, name) or importlib.util.find_spec(f"{module}.{name}"), statement
+    import guardian
+
+    assert all(hasattr(guardian, name) for name in guardian.__all__)
