@@ -260,7 +260,7 @@ def sweep_point(config: TaxinetConfig, out: Path) -> dict:
             "x_outside_state_set_steps": guardian["true_state_outside_state_set_steps"]}
 
 
-# The authors' published loop (as issue 20 quotes it): their attack, nominal clip and estimate
+# The authors' published loop (as their code runs it): their attack, nominal clip and estimate
 # smoothing, and a hand-set error of 1.5 m / 12° added to the CROWN box. Not sound: the error is not
 # calibrated (δ = 1).
 AUTHORS_PROFILE = {"attack": "rudder-target", "attack_clip_observation": False, "nominal_rudder_limit": 7.0,
