@@ -10,6 +10,7 @@ import pytest
 import guardian.nn as gnn
 from guardian.sets import Box
 from guardian.verify import CrownBounder, crown_bounds, ibp_bounds
+from guardian.verify.rounding import rounding_error
 
 MODELS = Path(__file__).resolve().parents[1] / ".." / "shared" / "models"
 
@@ -23,13 +24,14 @@ def test_bounds_are_crown_box_inflated_by_error():
     y = jnp.array([0.1, -0.2, 0.3, 0.0])
     bounder = CrownBounder(net, error)
     crown = crown_bounds(net, Box(y - 0.05, y + 0.05))
+    pad = rounding_error(net, Box(y - 0.05, y + 0.05))  # output_bounds' float32 padding
     box = bounder.bounds(y, 0.05)
-    np.testing.assert_allclose(box.lower, crown.lower - error, rtol=1e-6)
-    np.testing.assert_allclose(box.upper, crown.upper + error, rtol=1e-6)
+    np.testing.assert_allclose(box.lower, crown.lower - pad - error, rtol=1e-6)
+    np.testing.assert_allclose(box.upper, crown.upper + pad + error, rtol=1e-6)
     np.testing.assert_allclose(bounder.estimate(y), gnn.forward(net, y), rtol=1e-6)
     assert bounder.state_dim == 2 and bool(box.contains(bounder.estimate(y)))
     ibp_box = CrownBounder(net, error, method="ibp").bounds(y, 0.05)
-    np.testing.assert_allclose(ibp_box.lower, ibp_bounds(net, Box(y - 0.05, y + 0.05)).lower - error, rtol=1e-6)
+    np.testing.assert_allclose(ibp_box.lower, ibp_bounds(net, Box(y - 0.05, y + 0.05)).lower - pad - error, rtol=1e-6)
 
 
 def test_jit_vmap_and_per_input_eps():
@@ -44,8 +46,9 @@ def test_jit_vmap_and_per_input_eps():
     assert batch.lower.shape == (5, 2)
     np.testing.assert_allclose(batch.upper[2], bounder.bounds(ys[2], 0.05).upper, rtol=1e-5, atol=1e-6)
     point = bounder.bounds(y, 0.0)
-    np.testing.assert_allclose(point.lower, bounder.estimate(y), atol=1e-5)
-    np.testing.assert_allclose(point.upper, bounder.estimate(y), atol=1e-5)
+    pad = float(rounding_error(bounder.network, Box(y, y)).max())  # output_bounds' float32 padding
+    np.testing.assert_allclose(point.lower, bounder.estimate(y), atol=1e-5 + pad)
+    np.testing.assert_allclose(point.upper, bounder.estimate(y), atol=1e-5 + pad)
 
 
 def test_validation_outside_jit_and_nan_inside_jit():
