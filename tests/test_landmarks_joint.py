@@ -1,4 +1,4 @@
-"""The landmark scenario with one joint 4-D value function and the 2-input filter (issue 16)."""
+"""The landmark scenario with one joint 4-D value function and the 2-input filter."""
 
 import argparse
 import dataclasses
