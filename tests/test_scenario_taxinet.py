@@ -190,7 +190,7 @@ def test_shipped_error_models_meet_their_miss_probability_and_are_found():
 def test_the_config_files_are_the_profiles_they_name():
     from pathlib import Path
 
-    from guardian.cli import load_config
+    from guardian.scenarios.registry import load_config
 
     folder = Path(__file__).resolve().parents[1] / "configs"
     authors = load_config(taxinet, str(folder / "taxinet_authors.toml"))
