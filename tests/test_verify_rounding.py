@@ -327,3 +327,24 @@ if __name__ == "__main__":
     import json
     for row in padding_table():
         print(json.dumps(row))
+
+
+def test_the_padded_bounds_are_differentiable_and_step_outward_exactly():
+    """Attacks differentiate through X̄: the outward float32 step has the identity's gradient and moves by one ulp."""
+    import jax
+    import jax.numpy as jnp
+
+    from guardian.nn.layers import Dense, ReLU
+    from guardian.nn.network import Network
+    from guardian.verify import CrownBounder
+    from guardian.verify.rounding import step_outward
+
+    x = jnp.array([1.0, -3.5, 2.0 ** -20, jnp.inf], jnp.float32)  # (a subnormal step from 0 is flushed on CPU)
+    assert np.array_equal(np.asarray(step_outward(x, jnp.inf)), np.nextafter(np.asarray(x), np.float32(np.inf)))
+    assert np.array_equal(np.asarray(step_outward(x, -jnp.inf))[:3], np.nextafter(np.asarray(x), np.float32(-np.inf))[:3])
+    assert np.asarray(step_outward(x, -jnp.inf))[3] == np.inf  # an infinite bound stays infinite, not NaN
+    rng = np.random.default_rng(0)
+    net = Network((Dense(rng.normal(size=(8, 3)), rng.normal(size=8)), ReLU(), Dense(rng.normal(size=(2, 8)), np.zeros(2))), (3,))
+    bounder = CrownBounder(net, jnp.zeros(2))
+    grad = jax.grad(lambda y: bounder.bounds(y, 0.1).upper.sum())(jnp.array([0.2, -0.1, 0.3]))
+    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)

@@ -19,7 +19,7 @@ from guardian.filters.base import FAULT_INCONSISTENT_STATE_SET, Decision, Safety
 from guardian.nn.network import Network
 from guardian.sets import Box
 from guardian.systems.base import pad_outward
-from guardian.verify.rounding import node_rounding_errors
+from guardian.verify.rounding import node_rounding_errors, step_outward
 
 
 class StateBounder(Protocol):
@@ -81,11 +81,11 @@ class MonotoneBounder:
         if not isinstance(self.estimator, Network):
             lower, upper = self.estimator(y - eps), self.estimator(y + eps)
             return pad_outward(Box.tree_unflatten(None, (lower - self.estimator_error, upper + self.estimator_error)))
-        ball = Box.tree_unflatten(None, (jnp.nextafter(y - eps, -jnp.inf), jnp.nextafter(y + eps, jnp.inf)))
+        ball = Box.tree_unflatten(None, (step_outward(y - eps, -jnp.inf), step_outward(y + eps, jnp.inf)))
         forward_error = 2 * node_rounding_errors(self.estimator, ball)[-1][0].reshape(-1)
         lower = self.estimator(ball.lower) - forward_error - self.estimator_error
         upper = self.estimator(ball.upper) + forward_error + self.estimator_error
-        return Box.tree_unflatten(None, (jnp.nextafter(lower, -jnp.inf), jnp.nextafter(upper, jnp.inf)))
+        return Box.tree_unflatten(None, (step_outward(lower, -jnp.inf), step_outward(upper, jnp.inf)))
 
 
 @dataclass(frozen=True, eq=False)

@@ -202,10 +202,17 @@ def rounding_error(net: Network, box: Box) -> jax.Array:
     return (forward + verifier).reshape(-1)
 
 
+def step_outward(x: jax.Array, direction: float) -> jax.Array:
+    """Returns x moved one float32 step toward `direction` (±inf), with the identity's gradient (nextafter has none,
+    and attacks differentiate through the bounds)."""
+    value = jax.lax.stop_gradient(x)
+    return x + jnp.where(jnp.isfinite(value), jnp.nextafter(value, direction) - value, 0.0)
+
+
 def pad_for_rounding(net: Network, box: Box, bounds: Box) -> Box:
     """Returns `bounds` (m,), a method's box of `net`'s flattened outputs over `box`, widened by `rounding_error`
     and then by one float32 step on each side (so that the float32 difference cannot round inward)."""
     pad = rounding_error(net, box)
-    lower = jnp.nextafter(bounds.lower - pad, -jnp.inf)
-    upper = jnp.nextafter(bounds.upper + pad, jnp.inf)
+    lower = step_outward(bounds.lower - pad, -jnp.inf)
+    upper = step_outward(bounds.upper + pad, jnp.inf)
     return Box.tree_unflatten(None, (lower, upper))
