@@ -1,5 +1,6 @@
-"""CROWN and IBP on graphs: sound on every ONNX test model (samples and PGD), CROWN's chain result on chains,
-max pooling's relaxation valid, α-CROWN on graphs within CROWN and sound, and bab and the MILP refusing graphs."""
+"""Every method on graphs: CROWN and IBP sound on every ONNX test model (samples and PGD), max pooling's relaxation
+valid, α-CROWN within CROWN and sound, and bab and the MILP on residual, branching and max-pooling graphs sound,
+within α-CROWN's box, and the MILP's range attained by the inputs it found."""
 
 import jax
 import jax.numpy as jnp
@@ -13,11 +14,10 @@ import guardian.nn as gnn
 from guardian.nn import (AveragePool2d, Conv2d, Dense, Flatten, GlobalAveragePool, MaxPool2d, Network, Pad, ReLU,
                          forward_flat)
 from guardian.sets import Box
-from guardian.verify import CrownBounder, crown_bounds, ibp_bounds, output_bounds
-from guardian.verify.graph_crown import graph_crown_bounds
+from guardian.verify import CrownBounder, crown_bounds, ibp_bounds, milp_range, output_bounds
 from guardian.verify.relaxations import max_pool_relaxation
 from onnx_models import MODELS
-from test_verify_soundness import LAYER_ORDERS, _check, _cnn, _mlp, _pgd_extremes
+from test_verify_soundness import _check, _pgd_extremes
 
 
 def _load(tmp_path, name, seed):
@@ -34,28 +34,6 @@ def test_graph_outputs_stay_in_bounds(tmp_path, name, radius, seed):
     net = _load(tmp_path, name, seed)
     center = jax.random.normal(jax.random.PRNGKey(seed), (net.input_size,))
     _check(net, center, radius * jnp.ones(net.input_size), seed)
-
-
-CHAINS = {"mlp_relu": lambda k: _mlp(k, [3, 16, 16, 2], "relu"), "mlp_tanh": lambda k: _mlp(k, [2, 8, 8, 3], "tanh"),
-          "cnn_leaky": lambda k: _cnn(k, "leaky_relu"),
-          **{order: (lambda k, order=order: Network(LAYER_ORDERS[order](jax.random.split(k, 3)), (3,)))
-             for order in ("normalization_first", "clip_inside", "activations_back_to_back_and_last")}}
-
-
-@pytest.mark.parametrize("name", sorted(CHAINS))
-def test_graph_crown_on_a_chain_is_crown(name):
-    key = jax.random.PRNGKey(4)
-    net = CHAINS[name](key)
-    center = jax.random.uniform(jax.random.fold_in(key, 1), (net.input_size,))
-    box = Box(center - 0.1, center + 0.1)
-    chain, graph = jax.jit(crown_bounds)(net, box), jax.jit(graph_crown_bounds)(net, box)
-    scale = 1.0 + float(np.abs(np.asarray(chain.upper)).max())
-    if name == "activations_back_to_back_and_last":  # the graph path bounds Tanh's input by ReLU's image: tighter
-        assert np.all(np.asarray(graph.lower) >= np.asarray(chain.lower) - 1e-4 * scale)
-        assert np.all(np.asarray(graph.upper) <= np.asarray(chain.upper) + 1e-4 * scale)
-        return
-    np.testing.assert_allclose(graph.lower, chain.lower, rtol=1e-4, atol=1e-4 * scale)
-    np.testing.assert_allclose(graph.upper, chain.upper, rtol=1e-4, atol=1e-4 * scale)
 
 
 def test_a_skip_connection_sums_both_branches_exactly():
@@ -110,10 +88,10 @@ def _pad_pool_chain(key):
 
 def _tight_within_crown_and_sound(net, methods) -> dict:
     """Asserts each method's box lies within CROWN's and holds the outputs at 512 samples and PGD's points
-    of a box of radius 0.05; returns the sum of each box's widths over CROWN's, by method."""
+    of a box of radius 0.05 (all boxes from `output_bounds`); returns the sum of each box's widths over CROWN's, by method."""
     center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
     box = Box(center - 0.05, center + 0.05)
-    crown = jax.jit(crown_bounds)(net, box)
+    crown = jax.jit(lambda b: output_bounds(net, b, "crown"))(box)  # padded for rounding, as the others are
     points = jnp.concatenate([box.sample(jax.random.PRNGKey(9), 512), _pgd_extremes(net, box, jax.random.PRNGKey(10))])
     outputs = np.asarray(forward_flat(net, points))
     ratios = {}
@@ -128,19 +106,70 @@ def _tight_within_crown_and_sound(net, methods) -> dict:
     return ratios
 
 
-def test_alpha_crown_on_pooling_chains_and_graphs_and_bab_and_milp_refuse_graphs(tmp_path):
+def test_alpha_crown_on_pooling_chains_and_graphs(tmp_path):
     _tight_within_crown_and_sound(_pad_pool_chain(jax.random.PRNGKey(6)), ("alpha-crown",))
     _tight_within_crown_and_sound(_load(tmp_path, "weight_first_matmul", 0), ("alpha-crown",))
-    # graph α-CROWN: a skip connection, max pooling, and branches joined by Concat and Sub (LeakyRelu)
+    # a skip connection, max pooling, and branches joined by Concat and Sub (LeakyRelu)
     ratios = {name: _tight_within_crown_and_sound(_load(tmp_path, name, 0), ("alpha-crown",))["alpha-crown"]
               for name in ("residual_cnn", "max_pool_cnn", "branches_and_joins")}
     assert ratios["residual_cnn"] < 0.95  # 0.905 measured: the optimized slopes tighten CROWN's output pass
-    for name, what in (("residual_cnn", "a graph"), ("max_pool_cnn", "MaxPool2d")):
-        net = _load(tmp_path, name, 0)
-        flat = Box(-jnp.ones(net.input_size), jnp.ones(net.input_size))
-        for method in ("bab", "milp"):
-            with pytest.raises(ValueError, match=f"needs a chain of linear layers.*{what}.*'ibp', 'crown' and 'alpha-crown'"):
-                output_bounds(net, flat, method)
+
+
+def _pooled_residual(key):
+    """Returns conv -> ReLU -> max pool 2x2 -> [conv -> ReLU] + the pooled node -> flatten -> dense 2 on 1x4x6."""
+    keys = jax.random.split(key, 3)
+    conv = lambda k, c_in: Conv2d(jax.random.normal(k, (2, c_in, 3, 3)) / 3.0, 0.1 * jnp.ones(2), (1, 1), ((1, 1), (1, 1)))
+    layers = (conv(keys[0], 1), ReLU(), MaxPool2d((2, 2), (2, 2)), conv(keys[1], 2), ReLU(), gnn.Add(), Flatten(),
+              Dense(jax.random.normal(keys[2], (2, 12)), jnp.zeros(2)))
+    return Network(layers, (1, 4, 6), ((0,), (1,), (2,), (3,), (4,), (5, 3), (6,), (7,)))
+
+
+def _branches(key):
+    """Returns two branches of x (3,), LeakyReLU(Dense) and ReLU(Dense), joined by Sub and Concat, then Dense 2."""
+    keys = jax.random.split(key, 5)
+    layers = (Dense(jax.random.normal(keys[0], (4, 3)), jax.random.normal(keys[1], (4,))), gnn.LeakyReLU(0.1),
+              Dense(jax.random.normal(keys[2], (4, 3)), jnp.zeros(4)), ReLU(), gnn.Sub(), gnn.Concat(0, 3),
+              Dense(jax.random.normal(keys[3], (2, 12)) * 0.5, jax.random.normal(keys[4], (2,))))
+    return Network(layers, (3,), ((0,), (1,), (0,), (3,), (2, 4), (2, 5, 4), (6,)))
+
+
+GRAPHS = {"residual_cnn": lambda path: _load(path, "residual_cnn", 0),
+          "branches": lambda path: _branches(jax.random.PRNGKey(2)),
+          "max_pool_residual": lambda path: _pooled_residual(jax.random.PRNGKey(3))}
+
+
+@pytest.mark.parametrize("name", sorted(GRAPHS))
+def test_bab_and_milp_bound_graphs_within_alpha_crown_and_the_milp_range_is_attained(tmp_path, name):
+    """bab and the MILP on a skip connection, max pooling, and Concat/Sub joins: sound at samples and PGD points,
+    inside α-CROWN's box, bab never tighter than the MILP's exact range, and each MILP bound attained (to 1e-4)
+    by the network at the input HiGHS found for it."""
+    net = GRAPHS[name](tmp_path)
+    _tight_within_crown_and_sound(net, ("alpha-crown", "bab", "milp"))
+    center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
+    box = Box(center - 0.05, center + 0.05)
+    alpha = jax.jit(lambda b: output_bounds(net, b, "alpha-crown"))(box)
+    bab = jax.jit(lambda b: output_bounds(net, b, "bab"))(box)
+    exact = milp_range(net, box)
+    for tight in (bab, exact.box):
+        assert np.all(np.asarray(tight.lower) >= np.asarray(alpha.lower) - 1e-4)
+        assert np.all(np.asarray(tight.upper) <= np.asarray(alpha.upper) + 1e-4)
+    assert np.all(np.asarray(bab.lower) <= np.asarray(exact.box.lower) + 1e-4)
+    assert np.all(np.asarray(bab.upper) >= np.asarray(exact.box.upper) - 1e-4)
+    assert np.all(np.isfinite(exact.argmin)) and np.all(np.isfinite(exact.argmax))
+    for inputs, bound, sign in ((exact.argmin, exact.box.lower, 1.0), (exact.argmax, exact.box.upper, -1.0)):
+        assert np.all(inputs >= np.asarray(box.lower) - 1e-6) and np.all(inputs <= np.asarray(box.upper) + 1e-6)
+        attained = np.diagonal(np.asarray(forward_flat(net, jnp.asarray(inputs, jnp.float32))))
+        np.testing.assert_allclose(attained, np.asarray(bound), atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("name, smooth", [("max_pool_cnn", "Tanh"), ("branches_and_joins", "Elu")])
+def test_bab_bounds_graphs_with_smooth_activations_and_the_milp_refuses_them(tmp_path, name, smooth):
+    """The max-pool and branching ONNX models (Tanh; Elu, Softplus, Sigmoid): bab keeps those relaxed and stays
+    sound; the MILP has no exact encoding of them and says so."""
+    net = _load(tmp_path, name, 0)
+    _tight_within_crown_and_sound(net, ("bab",))
+    with pytest.raises(ValueError, match=f"piecewise-linear.*{smooth}"):
+        milp_range(net, Box(-jnp.ones(net.input_size), jnp.ones(net.input_size)))
 
 
 @pytest.mark.slow

@@ -191,5 +191,5 @@ def test_tiny_taxinet_inside_crown_holds_attacked_outputs():
 
 def test_refuses_sigmoid():
     net = _mlp(0, (2, 3, 1), Sigmoid)
-    with pytest.raises(ValueError, match="ReLU-type activations, got Sigmoid"):
+    with pytest.raises(ValueError, match="ReLU-type activations and max pooling\\), got Sigmoid"):
         milp_bounds(net, Box.from_center(np.zeros(2), 0.1))

@@ -1,6 +1,5 @@
 """Floating-point soundness: every method's box (through `output_bounds`) holds the network's own float32 output."""
 
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -16,7 +15,7 @@ from guardian.bounds import MonotoneBounder
 from guardian.nn import Dense, Elu, LeakyReLU, Network, Normalization, ReLU, Sigmoid, Softplus, Tanh, forward_flat
 from guardian.sets import Box
 from guardian.verify import METHODS, crown_bounds, output_bounds
-from guardian.verify.affine_chain import lower_network
+from guardian.verify.graph import prepare, relax
 from guardian.verify.milp import PAD, _minimum, _program, milp_bounds
 from guardian.verify.rounding import ELEMENTARY_ERROR, UNIT_ROUNDOFF, rounding_error
 
@@ -259,12 +258,12 @@ def test_milp_stopped_before_any_bound_gives_crowns_box():
 def test_milp_raises_on_an_infeasible_encoding():
     """Intermediate bounds that exclude every value (a bug, never a property of the box) make the MILP infeasible."""
     net, box = _small_relu_network()
-    chain = lower_network(net, box)
-    wrong = dataclasses.replace(chain, pre_lower=tuple(jnp.abs(u) + 100.0 for u in chain.pre_upper),
-                                pre_upper=tuple(jnp.abs(u) + 200.0 for u in chain.pre_upper))
-    program = _program(wrong, [np.zeros(lo.shape[0]) for lo in chain.pre_lower])
+    graph = prepare(net, box)
+    bounds = relax(graph).bounds
+    wrong = {i: (jnp.abs(upper) + 100.0, jnp.abs(upper) + 200.0) for i, (_, upper) in bounds.items()}
+    program = _program(graph, wrong, {i: np.zeros(upper.size) for i, (_, upper) in bounds.items()})
     with pytest.raises(RuntimeError, match="infeasible"):
-        _minimum(np.ones(chain.weights[-1].shape[1]), program, -np.inf, {})
+        _minimum(np.ones(net.output_size), program, -np.inf, {})
 
 
 def test_monotone_bounder_pads_a_network_estimator_by_its_rounding():

@@ -11,7 +11,7 @@ from guardian.nn import (Clip, Conv2d, Dense, Elu, Flatten, LeakyReLU, Network, 
                          Softplus, Tanh, forward_flat)
 from guardian.sets import Box
 from guardian.verify import crown_bounds, ibp_bounds
-from guardian.verify.crown import RELAXATIONS
+from guardian.verify.relaxations import RELAXATIONS
 
 ACTIVATIONS = {"relu": ReLU, "leaky_relu": lambda: LeakyReLU(0.1), "sigmoid": Sigmoid, "tanh": Tanh}
 PGD_STEPS = 30

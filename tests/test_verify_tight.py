@@ -12,8 +12,8 @@ from test_verify_soundness import _mlp, _pgd_extremes
 
 from guardian.nn import Dense, LeakyReLU, Network, Sigmoid, forward_flat
 from guardian.sets import Box
-from guardian.verify import METHODS, CrownBounder, output_bounds
-from guardian.verify.affine_chain import backward, lower_network, objective_rows, rows_to_box
+from guardian.verify import METHODS, CrownBounder, crown_bounds, output_bounds
+from guardian.verify.graph import backward, crown_slopes, prepare, relax, rows_to_box, stacked_identity, with_slopes
 
 TOL = 1e-5  # float32 rounding, relative to 1 + |output|
 
@@ -152,14 +152,19 @@ def test_bab_splits_leaky_relu_and_keeps_sigmoid_relaxed():
 
 
 def test_backward_with_crown_slopes_reproduces_crown():
+    """The prepared graph computes the network; the backward pass with CROWN's slopes given explicitly per row, for
+    explicit objective rows, is CROWN's box."""
     net = _taxinet_shaped(5)
     x = jax.random.uniform(jax.random.PRNGKey(6), (128,))
-    chain = lower_network(net, Box(x - 0.02, x + 0.02))
-    np.testing.assert_allclose(forward_flat(net, x), chain(x), rtol=1e-5, atol=1e-5)
-    bound = backward(chain, objective_rows(2), chain.pre_lower, chain.pre_upper).bound
-    box = rows_to_box(bound, 2)
-    np.testing.assert_allclose(box.lower, chain.crown.lower, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(box.upper, chain.crown.upper, rtol=1e-5, atol=1e-5)
+    box = Box(x - 0.02, x + 0.02)
+    graph = prepare(net, box)
+    np.testing.assert_allclose(forward_flat(net, x), graph(x), rtol=1e-5, atol=1e-5)
+    relaxed = relax(graph)
+    relaxations = with_slopes(graph, relaxed, crown_slopes(graph, relaxed, 4))
+    bound = backward(graph, graph.output, stacked_identity(graph.shapes[-1]), relaxations).bound
+    crown = crown_bounds(net, box)
+    np.testing.assert_allclose(rows_to_box(bound).lower, crown.lower, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(rows_to_box(bound).upper, crown.upper, rtol=1e-5, atol=1e-5)
 
 
 def test_output_bounds_refuses_an_unknown_method():

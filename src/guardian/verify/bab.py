@@ -2,12 +2,11 @@
 
 Each of the 2m objectives (every output's minimum and maximum) runs its own search, vmapped. A
 subdomain is a sub-box of the input box with some unstable ReLU-type neurons fixed: active
-(z >= 0, s = +1) or inactive (z <= 0, s = -1). It is bounded by α-β-CROWN (`affine_chain.backward`
+(z >= 0, s = +1) or inactive (z <= 0, s = -1). It is bounded by α-β-CROWN (`graph.backward`
 with the split neurons linear and the Lagrangian term -β s z, α and β >= 0 optimized by projected
 Adam, warm-started from the parent). Its intermediate bounds are the root's with the split signs
 applied; with at most INPUT_SPLIT_DIMENSIONS inputs (where input splits shrink the boxes) they are
-first recomputed on the subdomain's box under the splits (interval arithmetic for the first layer,
-CROWN after) and intersected with the root's. Above that, subdomains keep the root's box until no
+first recomputed on the subdomain's box under the splits (`graph.relax`) and intersected with the root's. Above that, subdomains keep the root's box until no
 unstable neuron is left, and the recomputation (a third of a round's time on TinyTaxiNet-sized
 networks, 128 inputs) tightened the render estimator's median width by under 1 % at a fixed
 number of rounds: the β terms of the bound carry the splits. An empty interval proves the subdomain empty (bound +inf).
@@ -42,95 +41,98 @@ render estimator's widths at 4 rounds are the same with 8 or 32 subdomains per r
 with more rounds; a round's time grows with the subdomains it bounds (the runway's refinement
 budget is 12 rounds × 2, tolerance 0.001).
 
-Neurons of other activations (sigmoid, tanh, clip) keep CROWN's relaxation and are never split;
-input splitting still converges for them as the boxes shrink, only slower.
+Neurons of other activations (sigmoid, tanh, clip) and max pooling keep CROWN's relaxation on each
+subdomain's bounds and are never split; input splitting still converges for them as the boxes shrink,
+only slower. Any `Network` graph (skip connections, joins, max pooling): the neurons are those of every
+ReLU-type layer, flattened in layer order.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from guardian.nn.network import Dense
 from guardian.sets import Box
-from guardian.verify.affine_chain import (RELU_TYPES, AffineChain, backward, initial_slopes, lower_network, objective_rows,
-                                          rows_to_box)
 from guardian.verify.alpha_crown import DECAY, LEARNING_RATE, optimize_slopes
-from guardian.verify.ibp import interval_step
+from guardian.verify.graph import BoundGraph, Relaxed, backward, crown_slopes, prepare, relax, relu_layers, rows_to_box
 
 ROUNDS, BATCH, ITERATIONS, ROOT_ITERATIONS = 8, 8, 10, 20
 INPUT_SPLIT_DIMENSIONS = 8  # up to this many inputs, a stalled ReLU split is followed by an input split
 
 
-def _split_layers(chain: AffineChain, flat: jax.Array) -> list:
-    """Returns the per-activation pieces (n_k,) of a vector over all neurons (N,)."""
-    sizes = [lo.shape[0] for lo in chain.pre_lower]
-    offsets = [sum(sizes[:k]) for k in range(len(sizes) + 1)]
-    return [flat[..., offsets[k]:offsets[k + 1]] for k in range(len(sizes))]
+class Root(NamedTuple):
+    """The search's start: the prepared graph over the whole box, CROWN's relaxation there and CROWN's output box."""
+
+    graph: BoundGraph
+    relaxed: Relaxed
+    crown: Box
+
+    @property
+    def neurons(self) -> list[tuple[int, tuple]]:
+        """Returns (layer index, input shape) of every ReLU-type layer: the neurons that can be split, in order."""
+        return [(i, self.graph.shapes[self.graph.inputs[i][0]]) for i in relu_layers(self.graph)]
 
 
-def _flat(chain: AffineChain, pieces) -> jax.Array:
-    """Returns the vector over all neurons (N,) from per-activation pieces (1, n_k) (None: zeros)."""
-    return jnp.concatenate([jnp.zeros_like(lo) if p is None else p[0] for p, lo in zip(pieces, chain.pre_lower)])
+def _root(net, box: Box) -> Root:
+    graph = prepare(net, box)
+    relaxed = relax(graph)
+    return Root(graph, relaxed, rows_to_box(backward(graph, graph.output, None, relaxed.relaxations).bound))
 
 
-def _intersect(a, b) -> tuple[jax.Array, jax.Array]:
-    """Returns the intersection of the intervals a = (lower, upper) and b, elementwise."""
-    return jnp.maximum(a[0], b[0]), jnp.minimum(a[1], b[1])
+def _split_layers(root: Root, flat: jax.Array) -> dict:
+    """Returns the per-layer pieces (*lead, *shape) of a vector over all neurons (*lead, N)."""
+    pieces, offset = {}, 0
+    for i, shape in root.neurons:
+        size = math.prod(shape)
+        pieces[i] = flat[..., offset:offset + size].reshape(flat.shape[:-1] + tuple(shape))
+        offset += size
+    return pieces
 
 
-def subdomain_bounds(chain: AffineChain, splits: list, recompute: bool = True) -> tuple[list, list, jax.Array]:
-    """Returns (lower, upper, empty): the bounds of each z_k (n_k,) on the subdomain of the chain's input
-    box with split signs `splits`, intersected with the chain's, and whether they prove it empty; without
-    `recompute`, the chain's bounds with the splits applied."""
-    lows, highs, empty = [], [], jnp.asarray(False)
-    for k, (lower, upper) in enumerate(zip(chain.pre_lower, chain.pre_upper)):
-        if recompute and k == 0:
-            lower, upper = _intersect((lower, upper), interval_step(Dense(chain.weights[0], chain.biases[0]),
-                                                                    chain.input_lower, chain.input_upper))
-        elif recompute:
-            bound = backward(chain, objective_rows(lower.shape[0]), lows, highs, depth=k + 1).bound
-            lower, upper = _intersect((lower, upper), (bound[:lower.shape[0]], -bound[lower.shape[0]:]))
-        lower = jnp.where(splits[k] > 0, jnp.maximum(lower, 0.0), lower)
-        upper = jnp.where(splits[k] < 0, jnp.minimum(upper, 0.0), upper)
-        empty = empty | jnp.any(lower > upper)
-        lows.append(lower)
-        highs.append(jnp.maximum(upper, lower))
-    return lows, highs, empty
+def _flat(root: Root, pieces: dict) -> jax.Array:
+    """Returns the vector over all neurons (N,) from per-layer pieces (1, *shape)."""
+    return jnp.concatenate([pieces[i][0].reshape(-1) for i, _ in root.neurons] or [jnp.zeros((0,), jnp.float32)])
 
 
-def _branch(chain: AffineChain, lows, highs, splits, result, root_width) -> tuple[jax.Array, jax.Array]:
+def _branch(root: Root, relaxed: Relaxed, splits: dict, result, lower, upper) -> tuple[jax.Array, jax.Array]:
     """Returns (neuron, coordinate): the unsplit unstable neuron with the largest intercept score (-1 if
     none), and N + the input coordinate with the largest (|input coefficient| + their mean) × width / root width."""
     scores = []
-    for activation, lower, upper, split, coeffs in zip(chain.activations, lows, highs, splits, result.coefficients):
-        unstable = (lower < 0) & (upper > 0) & (split == 0) & isinstance(activation, RELU_TYPES)
-        height = upper * -lower / jnp.where(unstable, upper - lower, 1.0)
-        scores.append(jnp.where(unstable, jnp.abs(coeffs[0]) * height, 0.0))
-    scores = jnp.concatenate(scores)
+    for i, _ in root.neurons:
+        low, high = relaxed.bounds[i]
+        unstable = (low < 0) & (high > 0) & (splits[i] == 0)
+        height = high * -low / jnp.where(unstable, high - low, 1.0)
+        scores.append(jnp.where(unstable, jnp.abs(result.coefficients[i][0]) * height, 0.0).reshape(-1))
+    num = sum(math.prod(shape) for _, shape in root.neurons)
+    root_width = jnp.maximum((root.graph.upper - root.graph.lower).reshape(-1), 1e-30)
     coefficients = jnp.abs(result.input_coefficients[0])
-    input_scores = (coefficients + jnp.mean(coefficients)) * (chain.input_upper - chain.input_lower) / root_width
-    return jnp.where(jnp.max(scores) > 0, jnp.argmax(scores), -1), scores.shape[0] + jnp.argmax(input_scores)
+    input_scores = (coefficients + jnp.mean(coefficients)) * (upper - lower) / root_width
+    if not scores:
+        return jnp.asarray(-1), num + jnp.argmax(input_scores)
+    scores = jnp.concatenate(scores)
+    return jnp.where(jnp.max(scores) > 0, jnp.argmax(scores), -1), num + jnp.argmax(input_scores)
 
 
-def bound_subdomain(chain: AffineChain, objective, lower, upper, splits_flat, slopes_flat, betas_flat,
+def bound_subdomain(root: Root, objective, lower, upper, splits_flat, slopes_flat, betas_flat,
                     iterations: int, learning_rate):
     """Returns (bound, slopes (N,), betas (N,), neuron, coordinate, value found) for one objective (m,) on the
     subdomain of the input box [lower, upper] (n,) with split signs `splits_flat` (N,); bound +inf if it
     is empty; neuron and coordinate are the `_branch` choices."""
-    root_width = jnp.maximum(chain.input_upper - chain.input_lower, 1e-30)
-    chain = dataclasses.replace(chain, input_lower=lower, input_upper=upper)
-    splits = _split_layers(chain, splits_flat)
-    lows, highs, empty = subdomain_bounds(chain, splits, recompute=lower.shape[0] <= INPUT_SPLIT_DIMENSIONS)
-    slopes = tuple(None if not isinstance(act, RELU_TYPES) else s[None]
-                   for act, s in zip(chain.activations, _split_layers(chain, slopes_flat)))
-    betas = tuple(b[None] for b in _split_layers(chain, betas_flat))
-    result, slopes, betas = optimize_slopes(chain, objective[None], lows, highs, slopes, iterations, learning_rate,
-                                            splits, betas)
-    return (jnp.where(empty, jnp.inf, result.bound[0]), _flat(chain, slopes), _flat(chain, betas),
-            *_branch(chain, lows, highs, splits, result, root_width), objective @ chain(result.minimizer[0]))
+    graph = root.graph.with_box(lower.reshape(root.graph.shapes[0]), upper.reshape(root.graph.shapes[0]))
+    splits = _split_layers(root, splits_flat)
+    relaxed = relax(graph, within=root.relaxed.bounds, splits=splits, recompute=lower.shape[0] <= INPUT_SPLIT_DIMENSIONS)
+    empty = jnp.asarray(False)
+    for low, high in relaxed.bounds.values():
+        empty = empty | jnp.any(low > high)
+    slopes = {i: s[None] for i, s in _split_layers(root, slopes_flat).items()}
+    betas = {i: b[None] for i, b in _split_layers(root, betas_flat).items()}
+    result, slopes, betas = optimize_slopes(graph, relaxed, objective.reshape((1,) + graph.shapes[-1]), slopes,
+                                            iterations, learning_rate, splits, betas)
+    return (jnp.where(empty, jnp.inf, result.bound[0]), _flat(root, slopes), _flat(root, betas),
+            *_branch(root, relaxed, splits, result, lower, upper), objective @ graph(result.minimizer[0]))
 
 
 def _children(pool, chosen, num_neurons: int):
@@ -151,25 +153,26 @@ def _children(pool, chosen, num_neurons: int):
             jnp.tile(rate, 2))
 
 
-def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int, iterations: int,
+def minimum_by_branching(root: Root, objective, rounds: int, batch: int, iterations: int,
                          root_iterations: int, learning_rate: float, tolerance: float = 0.0) -> tuple[jax.Array, jax.Array]:
     """Returns (lower bound, best value found) of min over the box of objective (m,) · output; the search
     stops once the bound is within `tolerance` × CROWN's width of the objective of the best value found."""
-    num = sum(lo.shape[0] for lo in chain.pre_lower)
-    gap = tolerance * jnp.abs(objective) @ chain.crown.width
+    num = sum(math.prod(shape) for _, shape in root.neurons)
+    gap = tolerance * jnp.abs(objective) @ root.crown.width
+    input_lower, input_upper = root.graph.lower.reshape(-1), root.graph.upper.reshape(-1)
     size = 1 + max(rounds, 1) * batch  # top_k needs at least `batch` slots
     zeros = jnp.zeros((num,), jnp.float32)
-    root = bound_subdomain(chain, objective, chain.input_lower, chain.input_upper, zeros,
-                           _flat(chain, initial_slopes(chain, 1)), zeros, root_iterations, learning_rate)
+    start = bound_subdomain(root, objective, input_lower, input_upper, zeros,
+                            _flat(root, crown_slopes(root.graph, root.relaxed, 1)), zeros, root_iterations, learning_rate)
     fields = ("bound", "slopes", "betas", "branch", "coordinate", "found")
-    root = root[:3] + (jnp.where(root[3] < 0, root[4], root[3]),) + root[4:]
+    start = start[:3] + (jnp.where(start[3] < 0, start[4], start[3]),) + start[4:]
     pool = {
-        "lower": jnp.tile(chain.input_lower, (size, 1)), "upper": jnp.tile(chain.input_upper, (size, 1)),
+        "lower": jnp.tile(input_lower, (size, 1)), "upper": jnp.tile(input_upper, (size, 1)),
         "splits": jnp.zeros((size, num), jnp.float32), "rate": jnp.ones((size,), jnp.float32),
         **{name: jnp.full((size,) + jnp.shape(value), jnp.inf if name == "bound" else 0, jnp.asarray(value).dtype
-                          ).at[0].set(value) for name, value in zip(fields, root)},
+                          ).at[0].set(value) for name, value in zip(fields, start)},
     }
-    bound_children = jax.vmap(lambda lo, hi, s, a, b, rate: bound_subdomain(chain, objective, lo, hi, s, a, b,
+    bound_children = jax.vmap(lambda lo, hi, s, a, b, rate: bound_subdomain(root, objective, lo, hi, s, a, b,
                                                                              iterations, learning_rate * rate))
 
     def searching(state):
@@ -193,7 +196,7 @@ def minimum_by_branching(chain: AffineChain, objective, rounds: int, batch: int,
         new = {"lower": lower, "upper": upper, "splits": splits, "rate": rates, **results}
         return r + 1, {name: pool[name].at[slots].set(new[name], mode="drop") for name in pool}, best
 
-    _, pool, best = jax.lax.while_loop(searching, one_round, (0, pool, root[-1]))
+    _, pool, best = jax.lax.while_loop(searching, one_round, (0, pool, start[-1]))
     open_bounds = jnp.where(pool["bound"] < best, pool["bound"], jnp.inf)
     return jnp.minimum(jnp.min(open_bounds), best), best
 
@@ -210,10 +213,10 @@ def bab_bounds(net, box: Box, rounds: int = ROUNDS, batch: int = BATCH, iteratio
     exact range (0: search until the budget is spent or no subdomain is open). A network with no
     activation (affine) gets CROWN's box, its exact range.
     """
-    chain = lower_network(net, box)
-    if chain.depth == 0:  # an affine network: CROWN's box, M c -+ |M| r + const, is its exact range
-        return chain.crown
-    size = chain.crown.lower.shape[0]
-    lower, _ = jax.vmap(lambda c: minimum_by_branching(chain, c, rounds, batch, iterations, root_iterations,
-                                                       learning_rate, tolerance))(objective_rows(size))
-    return rows_to_box(lower, size).intersect(chain.crown)
+    root = _root(net, box)
+    if not root.graph.nonlinear:  # an affine network: CROWN's box, M c -+ |M| r + const, is its exact range
+        return root.crown
+    eye = jnp.eye(root.crown.lower.shape[0], dtype=jnp.float32)
+    lower, _ = jax.vmap(lambda c: minimum_by_branching(root, c, rounds, batch, iterations, root_iterations,
+                                                       learning_rate, tolerance))(jnp.concatenate([eye, -eye]))
+    return rows_to_box(lower).intersect(root.crown)

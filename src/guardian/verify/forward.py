@@ -4,21 +4,18 @@ Every node's value is bounded by two linear functions of the n network inputs ov
 
     L(x) = A_l x + b_l  <=  node(x)  <=  A_u x + b_u = U(x),
 
-carried forward node by node (symbolic intervals with linear relaxations: Neurify, DeepPoly's
-forward form, auto_LiRPA's forward mode). A form is an array (n + 1, *node_shape): rows 0..n-1
-the coefficients, row n the constant. Through an affine layer W the forms map exactly,
-W⁺L + W⁻U <= W z <= W⁺U + W⁻L (in mean/half-gap form: W·mean ∓ |W|·gap). Through an activation
-the concrete input bounds [l, u] (the forms' extremes over the box, intersected with interval
-arithmetic) give its linear relaxation (`RELAXATIONS`), whose lines are composed with the forms.
-Max pooling uses CROWN's relaxation of max (`max_pool_relaxation`).
+carried forward node by node of the prepared graph (`graph.prepare`; symbolic intervals with linear
+relaxations: Neurify, DeepPoly's forward form, auto_LiRPA's forward mode), each layer by its rule's
+`forms` (`operators`). A form is an array (n + 1, *node_shape): rows 0..n-1 the coefficients, row n
+the constant. Through an affine layer W the forms map exactly, W⁺L + W⁻U <= W z <= W⁺U + W⁻L; through
+an activation or max pooling the concrete input bounds [l, u] (the forms' extremes over the box,
+intersected with interval arithmetic) give its linear relaxation, whose lines are composed with the forms.
 
 The cost per box is (n + 1) forward passes, so for n <= ~10 inputs it is far cheaper than CROWN's
 backward passes for intermediate bounds; the bounds tighten as the box shrinks, which is what
 splitting the input box buys: `forward_bounds(..., splits=k)` is the hull over k^n sub-boxes, and
 `rounds`/`batch` then bisect the few pieces whose looseness sets the hull (on the runway generator a
 handful of 256 pieces set the bounds of all 128 outputs), along the input that contributes most to their spread.
-
-A leading `Clip` reading only the input (NNet input clipping) is applied to the box itself, exactly.
 """
 
 from __future__ import annotations
@@ -26,10 +23,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from guardian.nn.network import Activation, Clip, LinearLayer, MaxPool2d, Network
+from guardian.nn.network import Network
 from guardian.sets import Box
-from guardian.verify.ibp import input_bounds, interval_rule
-from guardian.verify.relaxations import RELAXATIONS, max_pool_relaxation
+from guardian.verify.graph import prepare
+from guardian.verify.ibp import input_bounds
+from guardian.verify.operators import rule
 
 
 def _concretize(form, center, radius):
@@ -40,77 +38,20 @@ def _concretize(form, center, radius):
     return middle - spread, middle + spread
 
 
-def _map_rows(fn, *forms):
-    """Returns fn applied to every row of the forms (n + 1, *shape_j): a form (n + 1, *out_shape)."""
-    return jax.vmap(fn)(*forms)
-
-
-def _linear_forms(layer: LinearLayer, forms):
-    """Returns the (lower, upper) forms of an affine layer's output from those of its inputs [(L, U), ...]."""
-    means = [0.5 * (lower + upper) for lower, upper in forms]
-    gaps = [0.5 * (upper - lower) for lower, upper in forms]
-    mean = _map_rows(layer.linear, *means)
-    gap = _map_rows(layer.abs_linear, *gaps)
-    mean = mean.at[-1].add(jnp.broadcast_to(layer.offset(), mean.shape[1:]).astype(mean.dtype))
-    return mean - gap, mean + gap
-
-
-def _scale(slope, lower_form, upper_form):
-    """Returns slope⁺ L + slope⁻ U: a lower form of slope * z for L <= z <= U elementwise (an upper one with L, U swapped)."""
-    return jnp.maximum(slope, 0.0) * lower_form + jnp.minimum(slope, 0.0) * upper_form
-
-
-def _activation_forms(layer, forms, bounds):
-    """Returns the forms of an activation's output from its input forms (L, U) and concrete input bounds."""
-    lower_form, upper_form = forms
-    lower_slope, lower_intercept, upper_slope, upper_intercept = RELAXATIONS[type(layer)](layer, *bounds)
-    lower = _scale(lower_slope, lower_form, upper_form).at[-1].add(lower_intercept)
-    upper = _scale(upper_slope, upper_form, lower_form).at[-1].add(upper_intercept)
-    return lower, upper
-
-
-def _max_pool_forms(layer: MaxPool2d, forms, bounds):
-    """Returns the forms of max pooling's output: y >= the chosen input; y <= it where exact, else its largest upper bound."""
-    lower_form, upper_form = forms
-    choice, (_, _, upper_slope, upper_intercept) = max_pool_relaxation(layer, *bounds)
-    chosen = lambda form: jnp.sum(_map_rows(layer.patches, form) * choice, axis=-1)
-    lower = chosen(lower_form)
-    upper = (upper_slope * chosen(upper_form)).at[-1].add(upper_intercept)
-    return lower, upper
-
-
-def _input_forms(net: Network, lower, upper):
-    """Returns (center, radius, forms of node 0, first layer): the identity forms over the input box,
-    with a leading Clip that only the input feeds applied to the box."""
-    first = 0
-    readers = [i for i, sources in enumerate(net.inputs) if 0 in sources]
-    if net.layers and isinstance(net.layers[0], Clip) and readers == [0]:
-        lower, upper, first = net.layers[0](lower), net.layers[0](upper), 1
-    center, radius = (0.5 * (upper + lower)).reshape(-1), (0.5 * (upper - lower)).reshape(-1)
+def _propagate(net: Network, lower, upper) -> tuple[list, tuple]:
+    """Returns (the (lower, upper) bounds of every node of `net`'s prepared graph (`graph.prepare`), input first,
+    each the forms' extremes over the input box [lower, upper] (shape `net.input_shape`) intersected with interval
+    arithmetic; the output's forms)."""
+    graph = prepare(net, Box.tree_unflatten(None, (lower.reshape(-1), upper.reshape(-1))))
+    center, radius = (0.5 * (graph.upper + graph.lower)).reshape(-1), (0.5 * (graph.upper - graph.lower)).reshape(-1)
     n = center.shape[0]
     identity = jnp.concatenate([jnp.eye(n, dtype=center.dtype), jnp.zeros((1, n), center.dtype)])
-    form = identity.reshape((n + 1,) + tuple(net.input_shape))
-    return center, radius, (form, form), (lower, upper), first
-
-
-def _propagate(net: Network, lower, upper) -> tuple[list, tuple]:
-    """Returns (the (lower, upper) bounds of every node of `net`, input first, each the forms' extremes over the
-    input box [lower, upper] (shape `net.input_shape`) intersected with interval arithmetic; the output's forms)."""
-    center, radius, input_forms, input_box, first = _input_forms(net, lower, upper)
-    forms, bounds = [input_forms], [input_box]
-    if first:
-        forms.append(input_forms)
-        bounds.append(input_box)
-    for layer, sources in zip(net.layers[first:], net.inputs[first:]):
-        interval = interval_rule(layer, [bounds[j] for j in sources])
-        if isinstance(layer, LinearLayer):
-            out = _linear_forms(layer, [forms[j] for j in sources])
-        elif isinstance(layer, Activation):
-            out = _activation_forms(layer, forms[sources[0]], bounds[sources[0]])
-        elif isinstance(layer, MaxPool2d):
-            out = _max_pool_forms(layer, forms[sources[0]], bounds[sources[0]])
-        else:
-            raise ValueError(f"forward bounds: no rule for {type(layer).__name__}")
+    form = identity.reshape((n + 1,) + tuple(graph.shapes[0]))
+    forms, bounds = [(form, form)], [(graph.lower, graph.upper)]
+    for layer, sources in zip(graph.layers, graph.inputs):
+        layer_rule = rule(layer)
+        interval = layer_rule.interval(layer, [bounds[j] for j in sources])
+        out = layer_rule.forms(layer, [forms[j] for j in sources], [bounds[j] for j in sources])
         low, _ = _concretize(out[0], center, radius)
         _, high = _concretize(out[1], center, radius)
         forms.append(out)

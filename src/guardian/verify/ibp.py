@@ -5,8 +5,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from guardian.nn.network import Dense, LinearLayer, Network
+from guardian.nn.network import Network
 from guardian.sets import Box
+from guardian.verify.operators import rule
 
 
 def input_bounds(net: Network, box: Box) -> tuple[jax.Array, jax.Array]:
@@ -23,20 +24,9 @@ def interval_step(layer, lower: jax.Array, upper: jax.Array) -> tuple[jax.Array,
 
 def interval_rule(layer, bounds) -> tuple[jax.Array, jax.Array]:
     """Returns the (lower, upper) bounds of `layer`'s output over the product of its input boxes `bounds`
-    [(lower, upper), ...], one per input.
-
-    Affine layers use the center/radius form (as auto_LiRPA does); activations and max pooling are
-    monotone non-decreasing, so their interval is [f(lower), f(upper)] exactly.
-    """
-    if isinstance(layer, LinearLayer):
-        centers = [0.5 * (upper + lower) for lower, upper in bounds]
-        radii = [0.5 * (upper - lower) for lower, upper in bounds]
-        if isinstance(layer, Dense):  # row-vector products, so that a vmapped batch comes out batch-major
-            mid, dev = centers[0] @ layer.weight.T + layer.bias, radii[0] @ jnp.abs(layer.weight).T
-        else:
-            mid, dev = layer(*centers), layer.abs_linear(*radii)
-        return mid - dev, mid + dev
-    return layer(*(lower for lower, _ in bounds)), layer(*(upper for _, upper in bounds))
+    [(lower, upper), ...], one per input (`operators.rule(layer).interval`: affine layers in center/radius form,
+    as auto_LiRPA does; activations and max pooling are monotone non-decreasing, so [f(lower), f(upper)] exactly)."""
+    return rule(layer).interval(layer, bounds)
 
 
 def node_intervals(net: Network, lower: jax.Array, upper: jax.Array) -> list:

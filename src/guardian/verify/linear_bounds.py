@@ -1,9 +1,7 @@
-"""The algebra of linear bounds in a backward pass: coefficients mapped back through linear layers, contracted
-with constants, and the stacked (lower, upper) sign convention."""
+"""The algebra of linear bounds in a backward pass: coefficients mapped back through linear layers, and when
+interval arithmetic is already exact."""
 
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
@@ -26,28 +24,6 @@ def transpose_linear(fn, in_shapes, out_ndim: int, coeffs) -> list:
     flat = coeffs.reshape((-1,) + coeffs.shape[len(lead):])
     parts = jax.vmap(back)(flat)
     return [part.reshape(lead + tuple(shape)) for part, shape in zip(parts, in_shapes)]
-
-
-def transpose(layer, in_shape, coeffs):
-    """Returns coeffs (*lead, *out_shape) of a one-input `layer` mapped back through its linear part: (*lead, *in_shape)."""
-    out_ndim = len(jax.eval_shape(layer, jax.ShapeDtypeStruct(in_shape, jnp.float32)).shape)
-    return transpose_inputs(layer, [in_shape], out_ndim, coeffs)[0]
-
-
-def contract(coeffs, values, ndim):
-    """Returns the sum over the trailing `ndim` axes of coeffs (*lead, *shape) * values (broadcast): (*lead,)."""
-    return jnp.tensordot(coeffs, jnp.broadcast_to(values, coeffs.shape[coeffs.ndim - ndim:]), axes=ndim)
-
-
-def identity(shape):
-    """Returns the identity map on `shape` as coefficients (size, *shape)."""
-    size = math.prod(shape)
-    return jnp.eye(size, dtype=jnp.float32).reshape((size,) + tuple(shape))
-
-
-def signed_magnitude(coeffs):
-    """Returns |coeffs| for stacked (lower, upper) coefficients (2, ...), negated in the upper bound."""
-    return jnp.array([1.0, -1.0], jnp.float32).reshape((2,) + (1,) * (coeffs.ndim - 1)) * jnp.abs(coeffs)
 
 
 def interval_exact(layers) -> bool:

@@ -4,7 +4,7 @@
 | --- | --- | --- | --- |
 | "ibp" | `ibp` | interval bounds, layer by layer | yes (loosest, fastest) |
 | "crown" | `crown` | backward linear bounds (the paper's) | yes (the default) |
-| "alpha-crown" | `alpha_crown` | CROWN with optimized ReLU slopes, within CROWN's box (graphs too) | yes |
+| "alpha-crown" | `alpha_crown` | CROWN with optimized ReLU slopes, within CROWN's box | yes |
 | "bab" | `bab` | branch-and-bound over ReLU splits: anytime, exact with enough budget | yes, with a small budget |
 | "forward" | `forward` | forward-mode linear bounds, hull over `splits` pieces per input dimension | yes, for few inputs |
 | "milp" | `milp` | the exact range by a mixed-integer program (HiGHS) | no: offline reference, not jit-able |
@@ -13,9 +13,8 @@ All return a Box of the flattened outputs over the flattened input box and are s
 keywords are those of the method's function (`iterations`, `rounds`, `batch`, `time_limit`, ...).
 `output_bounds` pads every method's box by `rounding.rounding_error` (its float32 forward error and
 the method's own rounding), so that the box holds the float32 output `net(x)` too.
-"ibp", "crown", "alpha-crown" and "forward" bound any `Network` graph; "bab" and "milp" work on chains of
-linear layers and elementwise activations and raise ValueError for other graphs (skip connections,
-joins, max pooling).
+Every method bounds any `Network` graph (skip connections, joins, max pooling) through `graph.prepare` and
+the rules of `operators`; "milp" raises ValueError for layers it cannot encode exactly (the smooth activations).
 """
 
 from __future__ import annotations

@@ -1,30 +1,30 @@
-"""Exact output bounds of a ReLU-type network over an input box by mixed-integer linear programs.
+"""Exact output bounds of a piecewise-linear network over an input box by mixed-integer linear programs.
 
-An offline reference and test oracle, never on the per-step path. The network is lowered to its
-`AffineChain` (leading Clips applied to the box, Normalizations folded) and encoded with the
-variables x (the input box), h_k = σ_k(z_k) for every block k < K, with z_k = W_k h_{k-1} + b_k
-substituted (h_{-1} = x), and one binary δ per unstable neuron, l < 0 < u for CROWN's bounds [l, u]
-of its z padded outward (by the bound on their float32 rounding and PAD). With a the negative
-slope (0 for ReLU), h = max(z, a z) is exactly:
-- stable, l >= 0: h = z; stable, u <= 0: h = a z;
-- unstable: h >= z, h >= a z, h <= z - (1 - a) l (1 - δ), h <= a z + (1 - a) u δ.
-  For a < 1, δ = 1 leaves h = z and forces z >= 0 (from h >= a z); δ = 0 leaves h = a z and
-  forces z <= 0 (from h >= z); the remaining row, (1 - a)(u - z) >= 0 or (1 - a)(z - l) >= 0,
-  holds on [l, u], so every point of the graph over [l, u] is feasible with δ = [z >= 0].
-Each h_k is also bounded by [σ(l), σ(u)]. Output j's minimum and maximum are two MILPs in h_{K-1}
-solved by HiGHS (`scipy.optimize.milp`), 2 m in all.
+An offline reference and test oracle, never on the per-step path. The network's graph (`graph.prepare`:
+leading Clips applied to the box, Normalizations folded) is encoded node by node, each layer by its
+rule (`operators.rule(layer).encode`): one column per entry of every node (the input's bounded by the
+box), linear layers as equalities with their Jacobians, ReLU-type layers by the exact big-M encoding
+with one binary per unstable neuron, max pooling by the standard encoding of max with one binary per
+input that can be a window's maximum. The big-M bounds are CROWN's bounds of each nonlinear layer's
+input padded outward (by the bound on their float32 rounding and PAD); each such layer's output is also
+bounded by [f(l), f(u)]. Output j's minimum and maximum are two MILPs solved by HiGHS
+(`scipy.optimize.milp`), 2 m in all, and each optimal solution gives an input that attains its value.
 """
 
 from __future__ import annotations
+
+import math
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import coo_array
 
-from guardian.nn.network import Activation, Clip, Network
+from guardian.nn.network import MaxPool2d, Network
 from guardian.sets import Box
-from guardian.verify.affine_chain import RELU_TYPES, AffineChain, lower_network, negative_slope
+from guardian.verify.graph import BoundGraph, backward, prepare, relax, rows_to_box
+from guardian.verify.operators import RELU_TYPES, rule
 from guardian.verify.rounding import node_rounding_errors
 
 PAD = 1e-6  # relative outward padding of every bound: PAD * (1 + |bound|)
@@ -40,79 +40,64 @@ def _float64(array) -> np.ndarray:
     return np.asarray(array, dtype=np.float64)
 
 
-def _block_rows(weight, bias, lower, upper, unstable, slope, columns):
-    """Returns ((rows, cols, values), row_lower, row_upper): the constraints of one block, h = σ(W h_prev + b).
-
-    Each row is h_i - s W_i h_prev + m δ_i in [row_lower, row_upper] for the neuron i of that row:
-    one row per stable neuron (s = 1 or a, an equality), four per `unstable` one (see the module
-    docstring), whose δ are numbered in order. `columns` = (first column of h, of h_prev, of this
-    block's δ); rows count from 0.
-    """
-    h_start, prev_start, delta_start = columns
-    open_, stable = np.flatnonzero(unstable), np.flatnonzero(~unstable)
-    stable_slope = np.where(lower[stable] >= 0, 1.0, slope)
-    ones, inf, gap = np.ones(open_.size), np.full(open_.size, np.inf), 1.0 - slope
-    neuron = np.concatenate([stable, open_, open_, open_, open_])
-    scale = np.concatenate([stable_slope, ones, slope * ones, ones, slope * ones])
-    row_lower = np.concatenate([stable_slope * bias[stable], bias[open_], slope * bias[open_], -inf, -inf])
-    row_upper = np.concatenate([stable_slope * bias[stable], inf, inf, bias[open_] - gap * lower[open_],
-                                slope * bias[open_]])
-    row, n_prev = np.arange(neuron.size), weight.shape[1]
-    big_m_rows = stable.size + 2 * open_.size + np.arange(2 * open_.size)
-    rows = np.concatenate([row, np.repeat(row, n_prev), big_m_rows])
-    cols = np.concatenate([h_start + neuron, np.tile(prev_start + np.arange(n_prev), neuron.size),
-                           delta_start + np.tile(np.arange(open_.size), 2)])
-    values = np.concatenate([np.ones(neuron.size), (-scale[:, None] * weight[neuron]).ravel(),
-                             -gap * lower[open_], -gap * upper[open_]])
-    return (rows, cols, values), row_lower, row_upper
-
-
-def _pre_activation_rounding(net: Network, box: Box) -> list:
-    """Returns, per activation of the lowered chain, `rounding_error`'s bound (F + V) at its input node (n_k,) in
-    float64: how far CROWN's float32 intermediate bounds can miss the values they bound."""
+def _pre_activation_rounding(net: Network, box: Box, graph: BoundGraph) -> dict:
+    """Returns, per nonlinear layer of `graph`, `rounding_error`'s bound (F + V) at its input node (flat, float64):
+    how far CROWN's float32 intermediate bounds can miss the values they bound."""
     errors = node_rounding_errors(net, box)
-    leading = next((i for i, layer in enumerate(net.layers) if not isinstance(layer, Clip)), len(net.layers))
-    nodes = [i for i, layer in enumerate(net.layers) if isinstance(layer, Activation) and i >= leading]
-    return [_float64(errors[i][0] + errors[i][1]).reshape(-1) for i in nodes]
+    return {i: _float64(sum(errors[graph.origin[graph.inputs[i][0]]])).reshape(-1) for i in graph.nonlinear}
 
 
-def _program(chain: AffineChain, rounding: list):
-    """Returns (constraint, bounds, integrality, first column of h_{K-1}): the MILP of the chain's graph over its box,
-    each intermediate bound of the chain moved outward by `rounding` (per activation, (n_k,)).
+class Program(NamedTuple):
+    """A MILP over the graph: the constraint, the variable bounds, integrality, and each node's first column."""
 
-    Columns: x, h_0, ..., h_{K-1} (starts[k + 1] is h_k's first; h_{K-1} is x when K = 0), then the
-    δ of every block in order.
+    constraint: LinearConstraint
+    bounds: Bounds
+    integrality: np.ndarray
+    starts: np.ndarray
+
+
+def _program(graph: BoundGraph, bounds: dict, rounding: dict) -> Program:
+    """Returns the MILP of `graph` over its box, with the bounds (lower, upper) of each nonlinear layer's input
+    (by layer index) moved outward by `rounding` (flat, per layer) and PAD.
+
+    Columns: every node's entries (node k from starts[k]), then the binaries of the layers in order.
     """
-    sizes = [chain.input_lower.shape[0]] + [weight.shape[0] for weight in chain.weights[:-1]]
+    sizes = [math.prod(shape) for shape in graph.shapes]
     starts = np.cumsum([0] + sizes)
-    var_lower, var_upper = [_float64(chain.input_lower)], [_float64(chain.input_upper)]
-    entries = [(np.zeros(0, int), np.zeros(0, int), np.zeros(0))]
-    row_lower, row_upper, num_rows, num_deltas = [np.zeros(0)], [np.zeros(0)], 0, 0
-    for k, activation in enumerate(chain.activations):
-        lower, upper = _padded(_float64(chain.pre_lower[k]) - rounding[k], _float64(chain.pre_upper[k]) + rounding[k])
-        slope, unstable = negative_slope(activation), (lower < 0) & (upper > 0)
-        (rows, cols, values), block_lower, block_upper = _block_rows(
-            _float64(chain.weights[k]), _float64(chain.biases[k]), lower, upper, unstable, slope,
-            (starts[k + 1], starts[k], starts[-1] + num_deltas))
-        entries.append((rows + num_rows, cols, values))
-        num_rows += block_lower.size
-        row_lower.append(block_lower)
-        row_upper.append(block_upper)
-        num_deltas += int(unstable.sum())
-        var_lower.append(np.maximum(lower, slope * lower))
-        var_upper.append(np.maximum(upper, slope * upper))
-    rows, cols, values = (np.concatenate(parts) for parts in zip(*entries))
-    matrix = coo_array((values, (rows, cols)), shape=(num_rows, starts[-1] + num_deltas)).tocsr()
-    bounds = Bounds(np.concatenate(var_lower + [np.zeros(num_deltas)]),
-                    np.concatenate(var_upper + [np.ones(num_deltas)]))
-    integrality = np.concatenate([np.zeros(starts[-1]), np.ones(num_deltas)])
-    constraint = LinearConstraint(matrix, np.concatenate(row_lower), np.concatenate(row_upper))
-    return constraint, bounds, integrality, starts[-2]
+    var_lower, var_upper = np.full(starts[-1], -np.inf), np.full(starts[-1], np.inf)
+    var_lower[:sizes[0]], var_upper[:sizes[0]] = _float64(graph.lower).ravel(), _float64(graph.upper).ravel()
+    parts, num_rows, num_binaries = [], 0, 0
+    for i, (layer, sources) in enumerate(zip(graph.layers, graph.inputs)):
+        in_columns, in_shapes = [starts[j] for j in sources], [graph.shapes[j] for j in sources]
+        extra = {}
+        if i in bounds:
+            lower, upper = _padded(_float64(bounds[i][0]).ravel() - rounding[i], _float64(bounds[i][1]).ravel() + rounding[i])
+            source = slice(starts[sources[0]], starts[sources[0] + 1])
+            var_lower[source], var_upper[source] = np.maximum(var_lower[source], lower), np.minimum(var_upper[source], upper)
+            low_image, high_image = (_float64(layer(jnp.asarray(v, jnp.float32).reshape(in_shapes[0]))).ravel()
+                                     for v in (lower, upper))
+            out = slice(starts[i + 1], starts[i + 2])
+            var_lower[out], var_upper[out] = _padded(low_image, high_image)
+            extra = {"lower": lower, "upper": upper, "first_binary": starts[-1] + num_binaries}
+        rows = rule(layer).encode(layer, starts[i + 1], in_columns, in_shapes, **extra)
+        parts.append(rows._replace(rows=rows.rows + num_rows))
+        num_rows += rows.row_lower.size
+        num_binaries += rows.binaries
+    matrix = coo_array((np.concatenate([p.values for p in parts]),
+                        (np.concatenate([p.rows for p in parts]), np.concatenate([p.cols for p in parts]))),
+                       shape=(num_rows, starts[-1] + num_binaries)).tocsr()
+    constraint = LinearConstraint(matrix, np.concatenate([p.row_lower for p in parts]),
+                                  np.concatenate([p.row_upper for p in parts]))
+    integrality = np.concatenate([np.zeros(starts[-1]), np.ones(num_binaries)])
+    variable_bounds = Bounds(np.concatenate([var_lower, np.zeros(num_binaries)]),
+                             np.concatenate([var_upper, np.ones(num_binaries)]))
+    return Program(constraint, variable_bounds, integrality, starts)
 
 
-def _minimum(objective, program, fallback: float, options: dict) -> float:
-    """Returns a lower bound of min objective (n_{K-1},) · h_{K-1} over the program: what HiGHS proves at
-    optimality, the larger of that and `fallback` (CROWN's bound) at a time or iteration limit, else `fallback`.
+def _minimum(objective, program: Program, fallback: float, options: dict) -> tuple[float, np.ndarray | None]:
+    """Returns (a lower bound of min objective (m,) · output over the program, the input (n,) of the solution HiGHS
+    found, None if none): what HiGHS proves at optimality, the larger of that and `fallback` (CROWN's bound) at a
+    time or iteration limit, else `fallback`.
 
     HiGHS proves its dual bound at optimality and at a limit alike (the least bound of its open
     nodes; none before it has one), and the optimum where the solved problem has no integer
@@ -120,9 +105,9 @@ def _minimum(objective, program, fallback: float, options: dict) -> float:
     unbounded program raises RuntimeError: the box is not empty and every variable is bounded, so
     that is an error in the encoding.
     """
-    constraint, bounds, integrality, start = program
+    constraint, bounds, integrality, starts = program
     c = np.zeros(integrality.size)
-    c[start:start + objective.size] = objective
+    c[starts[-2]:starts[-1]] = objective
     result = milp(c, integrality=integrality, bounds=bounds, constraints=constraint, options=options)
     if result.status in (2, 3):
         raise RuntimeError(f"milp: the encoding is {'infeasible' if result.status == 2 else 'unbounded'}: "
@@ -132,13 +117,23 @@ def _minimum(objective, program, fallback: float, options: dict) -> float:
         proven = float(result.mip_dual_bound)
     elif result.status == 0 and not integrality.any():
         proven = float(result.fun)
+    found = None if result.x is None else result.x[:starts[1]]
     if result.status == 0 and np.isfinite(proven):
-        return proven
-    return max(proven, fallback)
+        return proven, found
+    return max(proven, fallback), found
 
 
-def milp_bounds(net: Network, box: Box, time_limit: float | None = None, mip_rel_gap: float = 1e-9) -> Box:
-    """Returns the Box (m,) of the exact min and max of each flattened output over the flattened input `box` (n,).
+class MilpRange(NamedTuple):
+    """The exact range `box` (m,) and, per output, the inputs (m, n) at which HiGHS found its minimum and maximum
+    (NaN where it found none)."""
+
+    box: Box
+    argmin: np.ndarray
+    argmax: np.ndarray
+
+
+def milp_range(net: Network, box: Box, time_limit: float | None = None, mip_rel_gap: float = 1e-9) -> MilpRange:
+    """Returns the `MilpRange` of each flattened output of `net` over the flattened input `box` (n,).
 
     Exact up to solver tolerance: the MILPs are solved in float64 on the float32 weights (the
     network itself runs in float32); each bound is HiGHS's dual bound, which at optimality lies
@@ -147,20 +142,33 @@ def milp_bounds(net: Network, box: Box, time_limit: float | None = None, mip_rel
     float32 intermediate bounds moved outward by `rounding.node_rounding_errors` (F + V) and PAD.
     `time_limit` (seconds) applies to each of the 2 m MILPs; one stopped by it gives the tighter of
     HiGHS's dual bound and CROWN's (each sound), CROWN's where HiGHS has none; so does any other
-    status but optimality. An infeasible encoding raises RuntimeError.
-    ValueError for activations other than ReLU and LeakyReLU (Sigmoid, Tanh, a Clip after the
-    leading ones).
+    status but optimality. An infeasible encoding raises RuntimeError. ValueError for layers with
+    no exact encoding (Sigmoid, Tanh, a Clip after the leading ones).
     """
-    chain = lower_network(net, box)
-    for activation in chain.activations:
-        if not isinstance(activation, RELU_TYPES):
-            raise ValueError(f"milp: exact bounds need piecewise-linear ReLU-type activations, "
-                             f"got {type(activation).__name__}")
-    program = _program(chain, _pre_activation_rounding(net, box))
+    graph = prepare(net, box)
+    relaxed = relax(graph)
+    for i in graph.nonlinear:
+        if not isinstance(graph.layers[i], RELU_TYPES + (MaxPool2d,)):
+            raise ValueError(f"milp: exact bounds need piecewise-linear layers (ReLU-type activations and max pooling), "
+                             f"got {type(graph.layers[i]).__name__}")
+    crown = rows_to_box(backward(graph, graph.output, None, relaxed.relaxations).bound)
+    program = _program(graph, relaxed.bounds, _pre_activation_rounding(net, box, graph))
     options = {"mip_rel_gap": mip_rel_gap} | ({} if time_limit is None else {"time_limit": time_limit})
-    weight, bias = _float64(chain.weights[-1]), _float64(chain.biases[-1])
-    crown_lower, crown_upper = _float64(chain.crown.lower), _float64(chain.crown.upper)
-    lower = np.array([_minimum(w, program, lo - b, options) + b for w, b, lo in zip(weight, bias, crown_lower)])
-    upper = np.array([b - _minimum(-w, program, b - hi, options) for w, b, hi in zip(weight, bias, crown_upper)])
-    lower, upper = _padded(lower, upper)
-    return Box(jnp.asarray(lower, jnp.float32), jnp.asarray(upper, jnp.float32))
+    size, n = crown.lower.shape[0], net.input_size
+    lows, highs, argmin, argmax = np.zeros(size), np.zeros(size), np.full((size, n), np.nan), np.full((size, n), np.nan)
+    for j, (low, high) in enumerate(zip(_float64(crown.lower), _float64(crown.upper))):
+        objective = np.eye(size)[j]
+        lows[j], found_min = _minimum(objective, program, low, options)
+        neg_high, found_max = _minimum(-objective, program, -high, options)
+        highs[j] = -neg_high
+        for target, found in ((argmin, found_min), (argmax, found_max)):
+            if found is not None:
+                target[j] = found
+    lower, upper = _padded(lows, highs)
+    return MilpRange(Box(jnp.asarray(lower, jnp.float32), jnp.asarray(upper, jnp.float32)), argmin, argmax)
+
+
+def milp_bounds(net: Network, box: Box, time_limit: float | None = None, mip_rel_gap: float = 1e-9) -> Box:
+    """Returns the Box (m,) of the exact min and max of each flattened output over the flattened input `box` (n,)
+    (`milp_range`'s box)."""
+    return milp_range(net, box, time_limit, mip_rel_gap).box

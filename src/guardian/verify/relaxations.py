@@ -1,7 +1,5 @@
 """Linear relaxations: per neuron, lines `lower_slope * x + lower_intercept <= f(x) <= upper_slope * x + upper_intercept`
 valid for x in [lower, upper], for every activation (`RELAXATIONS`) and for max pooling (`max_pool_relaxation`).
-
-`halves` turns a relaxation into the mean/half-gap form that the backward passes use.
 """
 
 from __future__ import annotations
@@ -140,8 +138,6 @@ RELAXATIONS = {
 }
 
 
-
-
 def max_pool_relaxation(layer: MaxPool2d, lower, upper):
     """Returns (choice, relaxation): per output of max pooling over inputs in [lower, upper] (C, H, W), the one-hot
     `choice` (C, out_h, out_w, kh * kw) of the window's input x_s with the largest lower bound, and the relaxation
@@ -159,17 +155,3 @@ def max_pool_relaxation(layer: MaxPool2d, lower, upper):
     exact = chosen_lower >= jnp.max(jnp.where(choice > 0, -jnp.inf, window_upper), axis=-1)
     one, zero = jnp.ones_like(chosen_lower), jnp.zeros_like(chosen_lower)
     return choice, (one, zero, jnp.where(exact, 1.0, 0.0), jnp.where(exact, 0.0, jnp.max(window_upper, axis=-1)))
-
-
-def halves(relaxation, offset):
-    """Returns (slope mean, slope half-gap, intercept mean, intercept half-gap) of an activation's relaxation.
-
-    A linear bound with coefficients M takes the lower line where M is positive and the upper
-    line where negative: M+ a + M- b = M (a + b)/2 + |M| (a - b)/2; an upper bound the reverse,
-    which flips the sign of the |M| term. The intercepts absorb the `offset` of the linear layer
-    before the activation (s (Wx + b) + t = s Wx + (t + s b)), so that layer's offset is skipped.
-    """
-    lower_slope, lower_intercept, upper_slope, upper_intercept = relaxation
-    slope_mean, slope_gap = 0.5 * (lower_slope + upper_slope), 0.5 * (lower_slope - upper_slope)
-    return (slope_mean, slope_gap, 0.5 * (lower_intercept + upper_intercept) + slope_mean * offset,
-            0.5 * (lower_intercept - upper_intercept) + slope_gap * offset)
