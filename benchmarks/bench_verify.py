@@ -7,8 +7,9 @@ stride-2 conv stem, one residual block, global average pooling) and a pooling CN
 pool, conv, average pool); and the throughput of a vmapped batch of boxes (1,000; 100 for the
 CNNs, whose backward passes carry 256 x 1,024 coefficients per box); for the two graphs also α-CROWN
 (graph CROWN's output pass with optimized ReLU slopes) and its mean width against CROWN's on the same
-boxes; writes the numbers and machine info as JSON
-(default benchmarks/out/verify.json). JAX runs with synchronous CPU dispatch, as the `guardian`
+boxes; writes the numbers, the bounds of the first 16 boxes and machine info as JSON
+(default benchmarks/out/verify.json). Two versions of the library compare with
+`python benchmarks/compare_verify.py before.json after.json` (run this script with each on the path). JAX runs with synchronous CPU dispatch, as the `guardian`
 command does (`guardian.runtime.use_synchronous_dispatch`); `--async-dispatch` keeps JAX's default.
 """
 
@@ -30,7 +31,7 @@ from guardian.verify import output_bounds
 
 REFERENCE = Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "nnv"
 NETWORKS = {"relu_mlp_12x256": "relu_mlp_12x256_0.onnx", "tiny_taxinet": "tiny_taxinet.onnx"}
-EPS, BATCH, CNN_BATCH, SINGLE_CALLS, BATCH_CALLS = 0.01, 1000, 100, 3000, 30
+EPS, BATCH, CNN_BATCH, SINGLE_CALLS, BATCH_CALLS, BOUNDS_KEPT = 0.01, 1000, 100, 3000, 30, 16
 
 
 def _conv(key, out_channels, in_channels, stride=1):
@@ -58,8 +59,9 @@ def pooling_cnn(key) -> gnn.Network:
 
 
 def bench_network(net: gnn.Network, batch: int = BATCH, method: str = "crown") -> dict:
-    """Returns single-call latency (us), batched throughput (boxes/s) and the mean output width over the
-    batch's boxes of jitted `method` (`guardian.verify.output_bounds`) for `net`."""
+    """Returns single-call latency (us), batched throughput (boxes/s), the mean output width over the
+    batch's boxes of jitted `method` (`guardian.verify.output_bounds`) for `net`, and the bounds of the first
+    BOUNDS_KEPT boxes (lists (k, m)), for comparing two versions of the library on the same boxes."""
     def bounds(lower, upper):
         box = output_bounds(net, Box.tree_unflatten(None, (lower, upper)), method)
         return box.lower, box.upper
@@ -79,6 +81,8 @@ def bench_network(net: gnn.Network, batch: int = BATCH, method: str = "crown") -
         "batch_median_ms": float(np.median(batch_times) * 1e3),
         "batch_boxes_per_s": float(batch / np.median(batch_times)),
         "eps": EPS,
+        "bounds_lower": np.asarray(lower[:BOUNDS_KEPT]).tolist(),
+        "bounds_upper": np.asarray(upper[:BOUNDS_KEPT]).tolist(),
     }
 
 
