@@ -86,32 +86,36 @@ def _pad_pool_chain(key):
                    (1, 4, 4))
 
 
-def _tight_within_crown_and_sound(net, methods) -> dict:
-    """Asserts each method's box lies within CROWN's and holds the outputs at 512 samples and PGD's points
-    of a box of radius 0.05 (all boxes from `output_bounds`); returns the sum of each box's widths over CROWN's, by method."""
-    center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
-    box = Box(center - 0.05, center + 0.05)
-    crown = jax.jit(lambda b: output_bounds(net, b, "crown"))(box)  # padded for rounding, as the others are
+def _tight_within_crown_and_sound(net, methods, given: dict | None = None) -> dict:
+    """Asserts each method's box (and each box in `given`, by name) lies within CROWN's and holds the outputs at
+    512 samples and PGD's points of a box of radius 0.05 (all boxes from `output_bounds`, which reuses its
+    compiled programs); returns the boxes by method, CROWN's as "crown"."""
+    box = _radius_box(net)
+    boxes = {"crown": output_bounds(net, box, "crown")}  # padded for rounding, as the others are
     points = jnp.concatenate([box.sample(jax.random.PRNGKey(9), 512), _pgd_extremes(net, box, jax.random.PRNGKey(10))])
     outputs = np.asarray(forward_flat(net, points))
-    ratios = {}
-    for method in methods:
-        bound = (lambda b: output_bounds(net, b, method)) if method == "milp" else jax.jit(
-            lambda b, method=method: output_bounds(net, b, method))
-        tight = bound(box)
+    crown = boxes["crown"]
+    for method, tight in [(m, output_bounds(net, box, m)) for m in methods] + list((given or {}).items()):
         assert np.all(np.asarray(tight.lower) >= np.asarray(crown.lower) - 1e-4), method
         assert np.all(np.asarray(tight.upper) <= np.asarray(crown.upper) + 1e-4), method
         assert np.all(outputs >= np.asarray(tight.lower) - 1e-4) and np.all(outputs <= np.asarray(tight.upper) + 1e-4)
-        ratios[method] = float(jnp.sum(tight.width) / jnp.sum(crown.width))
-    return ratios
+        boxes[method] = tight
+    return boxes
+
+
+def _radius_box(net) -> Box:
+    """Returns the test box: radius 0.05 about a uniform random centre (seed 8)."""
+    center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
+    return Box(center - 0.05, center + 0.05)
 
 
 def test_alpha_crown_on_pooling_chains_and_graphs(tmp_path):
     _tight_within_crown_and_sound(_pad_pool_chain(jax.random.PRNGKey(6)), ("alpha-crown",))
     _tight_within_crown_and_sound(_load(tmp_path, "weight_first_matmul", 0), ("alpha-crown",))
     # a skip connection, max pooling, and branches joined by Concat and Sub (LeakyRelu)
-    ratios = {name: _tight_within_crown_and_sound(_load(tmp_path, name, 0), ("alpha-crown",))["alpha-crown"]
-              for name in ("residual_cnn", "max_pool_cnn", "branches_and_joins")}
+    boxes = {name: _tight_within_crown_and_sound(_load(tmp_path, name, 0), ("alpha-crown",))
+             for name in ("residual_cnn", "max_pool_cnn", "branches_and_joins")}
+    ratios = {name: float(jnp.sum(b["alpha-crown"].width) / jnp.sum(b["crown"].width)) for name, b in boxes.items()}
     assert ratios["residual_cnn"] < 0.95  # 0.905 measured: the optimized slopes tighten CROWN's output pass
 
 
@@ -144,19 +148,17 @@ def test_bab_and_milp_bound_graphs_within_alpha_crown_and_the_milp_range_is_atta
     inside α-CROWN's box, bab never tighter than the MILP's exact range, and each MILP bound attained (to 1e-4)
     by the network at the input HiGHS found for it."""
     net = GRAPHS[name](tmp_path)
-    _tight_within_crown_and_sound(net, ("alpha-crown", "bab", "milp"))
-    center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
-    box = Box(center - 0.05, center + 0.05)
-    alpha = jax.jit(lambda b: output_bounds(net, b, "alpha-crown"))(box)
-    bab = jax.jit(lambda b: output_bounds(net, b, "bab"))(box)
+    box = _radius_box(net)
     exact = milp_range(net, box)
+    boxes = _tight_within_crown_and_sound(net, ("alpha-crown", "bab"), {"milp": exact.box})
+    alpha, bab = boxes["alpha-crown"], boxes["bab"]
     for tight in (bab, exact.box):
         assert np.all(np.asarray(tight.lower) >= np.asarray(alpha.lower) - 1e-4)
         assert np.all(np.asarray(tight.upper) <= np.asarray(alpha.upper) + 1e-4)
     assert np.all(np.asarray(bab.lower) <= np.asarray(exact.box.lower) + 1e-4)
     assert np.all(np.asarray(bab.upper) >= np.asarray(exact.box.upper) - 1e-4)
     assert np.all(np.isfinite(exact.argmin)) and np.all(np.isfinite(exact.argmax))
-    for inputs, bound, sign in ((exact.argmin, exact.box.lower, 1.0), (exact.argmax, exact.box.upper, -1.0)):
+    for inputs, bound in ((exact.argmin, exact.box.lower), (exact.argmax, exact.box.upper)):
         assert np.all(inputs >= np.asarray(box.lower) - 1e-6) and np.all(inputs <= np.asarray(box.upper) + 1e-6)
         attained = np.diagonal(np.asarray(forward_flat(net, jnp.asarray(inputs, jnp.float32))))
         np.testing.assert_allclose(attained, np.asarray(bound), atol=1e-4, rtol=0)

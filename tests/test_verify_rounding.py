@@ -87,7 +87,8 @@ def test_the_cancelling_example_holds_its_float32_output():
     points = jnp.linspace(1e-5, 2e-5, 11)[:, None]
     assert not np.asarray(forward_flat(CANCELLING, points)).any()
     _check_every_method(CANCELLING, box, points)
-    assert float(crown_bounds(CANCELLING, box).lower[0]) > 0  # unpadded, CROWN's box misses it
+    for method in ("alpha-crown", "milp"):  # unpadded, these boxes (right in real arithmetic) miss it
+        assert float(METHODS[method](CANCELLING, box).lower[0]) > 0, method
 
 
 ACTIVATIONS = {"relu": ReLU, "leaky": lambda: LeakyReLU(0.1), "tanh": Tanh, "sigmoid": Sigmoid}

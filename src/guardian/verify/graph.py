@@ -145,15 +145,20 @@ def backward(graph: BoundGraph, start: int, objective, relaxations: dict, splits
         const = jnp.zeros(coeffs[start].shape[:1], jnp.float32)
         first = start
     coefficients = {}
+    mirrored = objective is None  # rows [M; -M] until a nonlinear layer is passed (linear layers keep the mirror)
     for i in reversed(range(first)):
         bound = coeffs.pop(i + 1, None)
         if bound is None:  # node i + 1 does not reach `start`
             continue
         layer, sources, ndim = graph.layers[i], graph.inputs[i], len(shapes[i + 1])
+        if mirrored and not coeffs and _ends_at_first_dense(graph, i, relaxations, splits, bound):
+            coefficients[i] = bound
+            return _through_first_dense(graph, bound, const, relaxations[i], graph.layers[sources[0] - 1], coefficients)
         in_shapes = [shapes[j] for j in sources]
         if isinstance(layer, LinearLayer):
             parts, term = rule(layer).backward(layer, bound, in_shapes, ndim)
         else:
+            mirrored = False
             coefficients[i] = bound
             parts, term = rule(layer).backward(layer, bound, relaxations[i], in_shapes, ndim)
             if splits is not None and i in splits and betas is not None:
@@ -166,6 +171,50 @@ def backward(graph: BoundGraph, start: int, objective, relaxations: dict, splits
     center = 0.5 * (graph.upper + graph.lower).reshape(-1)
     radius = 0.5 * (graph.upper - graph.lower).reshape(-1)
     bound = const + flat @ center - jnp.abs(flat) @ radius
+    return Backward(bound, center - radius * jnp.sign(flat), coefficients, flat)
+
+
+def _ends_at_first_dense(graph: BoundGraph, i: int, relaxations: dict, splits, coeffs) -> bool:
+    """Returns whether what is left of a backward pass that reaches layer i with coefficients `coeffs` alone is an
+    activation with one line per neuron (no slopes per row, no split), then a Dense layer reading the input."""
+    layer, source = graph.layers[i], graph.inputs[i][0]
+    if isinstance(layer, LinearLayer) or relaxations[i].choice is not None or (splits is not None and i in splits):
+        return False
+    if relaxations[i].lower_slope.ndim != len(graph.shapes[source]) or source == 0:
+        return False
+    return isinstance(graph.layers[source - 1], Dense) and graph.inputs[source - 1] == (0,) and coeffs.ndim == 2
+
+
+def _through_first_dense(graph: BoundGraph, coeffs, const, relaxation: Relaxation, dense: Dense,
+                         coefficients: dict) -> Backward:
+    """Returns the `Backward` of coeffs (r, m) · f(W x + b) + const with f's relaxation and Dense(W, b) reading the
+    input, for mirrored rows coeffs = [M; -M] that no nonlinear layer has touched (they depend on the weights alone).
+
+    The lines' slopes s and intercepts t split into mean and half-gap (the lower line where a coefficient is
+    positive is mean + gap: C s_sel = C s_mean + |C| s_gap), so the per-box terms scale the weight rows instead
+    of the r x m coefficients: C (s_mean W) + |C| (s_gap W). When C is a constant (a later layer's weight, with
+    the weights closed over under jit), a vmapped batch is one matrix product with C and |C|, never an (r, m)
+    array per box; the products are taken with M alone: ±M (s_mean W) + |M| (s_gap W).
+    """
+    slope_mean = 0.5 * (relaxation.lower_slope + relaxation.upper_slope)
+    slope_gap = 0.5 * (relaxation.lower_slope - relaxation.upper_slope)
+    intercept_mean = 0.5 * (relaxation.lower_intercept + relaxation.upper_intercept)
+    intercept_gap = 0.5 * (relaxation.lower_intercept - relaxation.upper_intercept)
+    center = 0.5 * (graph.upper + graph.lower).reshape(-1)
+    radius = 0.5 * (graph.upper - graph.lower).reshape(-1)
+    half = coeffs[:coeffs.shape[0] // 2]
+    magnitude = jnp.abs(half)
+
+    def products(scale):  # rows (n + 1, m) times C^T and |C|^T: the radius-scaled weight columns, then the centre
+        at_center = center @ dense.weight.T + dense.bias
+        mean = jnp.concatenate([dense.weight.T * scale[:, None] * slope_mean,
+                                (at_center * slope_mean + intercept_mean)[None]]) @ half.T
+        gap = jnp.concatenate([dense.weight.T * scale[:, None] * slope_gap,
+                               (at_center * slope_gap + intercept_gap)[None]]) @ magnitude.T
+        return [mean + gap, gap - mean]  # the rows M, then -M
+
+    bound = const + jnp.concatenate([spread[-1] - jnp.sum(jnp.abs(spread[:-1]), axis=0) for spread in products(radius)])
+    flat = jnp.concatenate([rows[:-1].T for rows in products(jnp.ones_like(radius))])  # input coefficients (r, n)
     return Backward(bound, center - radius * jnp.sign(flat), coefficients, flat)
 
 

@@ -57,11 +57,25 @@ def _trailing_sum(array, ndim: int):
     return jnp.sum(array, axis=tuple(range(array.ndim - ndim, array.ndim))) if ndim else array
 
 
+def _contract(coeffs, values, ndim: int):
+    """Returns Σ over the trailing `ndim` axes of coeffs (r, *shape) * values ((*shape) or (r, *shape)): (r,)."""
+    if jnp.ndim(values) <= ndim:  # one value per entry: a matrix-vector product
+        return jnp.tensordot(coeffs, jnp.broadcast_to(values, coeffs.shape[coeffs.ndim - ndim:]), axes=ndim)
+    return _trailing_sum(coeffs * values, ndim)
+
+
 def _through_lines(relaxation: Relaxation, coeffs, ndim: int):
-    """Returns (coefficients, constant): the lower bound of coeffs (r, *shape) · f(x) as coefficients of x plus a constant (r,)."""
-    positive = coeffs >= 0
-    const = _trailing_sum(coeffs * jnp.where(positive, relaxation.lower_intercept, relaxation.upper_intercept), ndim)
-    return coeffs * jnp.where(positive, relaxation.lower_slope, relaxation.upper_slope), const
+    """Returns (coefficients, constant): the lower bound of coeffs (r, *shape) · f(x) as coefficients of x plus a constant (r,).
+
+    The lower line serves where a coefficient is positive and the upper one where negative; in mean/half-gap form,
+    C s_sel = C (s_l + s_u)/2 + |C| (s_l - s_u)/2, so no array of selected lines per row is formed.
+    """
+    magnitude = jnp.abs(coeffs)
+    slope_mean = 0.5 * (relaxation.lower_slope + relaxation.upper_slope)
+    slope_gap = 0.5 * (relaxation.lower_slope - relaxation.upper_slope)
+    const = (_contract(coeffs, 0.5 * (relaxation.lower_intercept + relaxation.upper_intercept), ndim)
+             + _contract(magnitude, 0.5 * (relaxation.lower_intercept - relaxation.upper_intercept), ndim))
+    return coeffs * slope_mean + magnitude * slope_gap, const
 
 
 def _map_rows(fn, *forms):
