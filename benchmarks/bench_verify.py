@@ -1,4 +1,5 @@
-"""Latency and throughput of jitted CROWN (and α-CROWN on the graphs): `python benchmarks/bench_verify.py [out.json] [--async-dispatch]`.
+"""Latency and throughput of jitted CROWN (and α-CROWN on the graphs): `python benchmarks/bench_verify.py [out.json]
+[--async-dispatch] [--quick]`.
 
 Measures the median latency of one jitted CROWN call (network weights closed over, as in
 `CrownBounder`) for the 12-input 2x256 ReLU MLP and TinyTaxiNet (chains: CROWN's fast path),
@@ -9,7 +10,9 @@ CNNs, whose backward passes carry 256 x 1,024 coefficients per box); for the two
 (graph CROWN's output pass with optimized ReLU slopes) and its mean width against CROWN's on the same
 boxes; writes the numbers, the bounds of the first 16 boxes and machine info as JSON
 (default benchmarks/out/verify.json). Two versions of the library compare with
-`python benchmarks/compare_verify.py before.json after.json` (run this script with each on the path). JAX runs with synchronous CPU dispatch, as the `guardian`
+`python benchmarks/compare_verify.py before.json after.json` (run this script with each on the path);
+`--quick` makes a tenth of the single calls and a third of the batches, so that runs of the two can
+alternate, and compare_verify takes the best of several runs per side (comma-separated files). JAX runs with synchronous CPU dispatch, as the `guardian`
 command does (`guardian.runtime.use_synchronous_dispatch`); `--async-dispatch` keeps JAX's default.
 """
 
@@ -87,8 +90,11 @@ def bench_network(net: gnn.Network, batch: int = BATCH, method: str = "crown") -
 
 
 def main(argv: list[str]) -> None:
+    global SINGLE_CALLS, BATCH_CALLS
     asynchronous = "--async-dispatch" in argv
-    argv = [a for a in argv if a != "--async-dispatch"]
+    if "--quick" in argv:  # a tenth of the calls: for interleaving runs of two versions
+        SINGLE_CALLS, BATCH_CALLS = SINGLE_CALLS // 10, BATCH_CALLS // 3
+    argv = [a for a in argv if a not in ("--async-dispatch", "--quick")]
     if not asynchronous:
         use_synchronous_dispatch()
     out = Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parent / "out" / "verify.json"

@@ -1,8 +1,9 @@
-"""Compares two `bench_verify.py` reports: `python benchmarks/compare_verify.py before.json after.json [out.md]`.
+"""Compares `bench_verify.py` reports: `python benchmarks/compare_verify.py BEFORE[,BEFORE...] AFTER[,AFTER...] [out.md]`.
 
-For every network and method in both, prints the largest difference of the bounds on the same boxes (absolute,
-and relative to 1 + the largest |bound|) and the ratios after / before of the single-call median latency and of
-the batched throughput, as a Markdown table (also written to out.md when given).
+For every network and method in both sides, prints the largest difference of the bounds on the same boxes
+(absolute, and relative to 1 + the largest |bound|), and the single-call median latency and the batched
+throughput before and after, each side's best over its reports (the least latency, the most throughput: runs
+on a shared machine differ by more than the versions do), as a Markdown table (also written to out.md).
 """
 
 from __future__ import annotations
@@ -12,6 +13,16 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+
+def best(reports: list[dict]) -> dict:
+    """Returns the first report's results with each latency the least and each throughput the most over `reports`."""
+    results = {name: dict(result) for name, result in reports[0]["results"].items()}
+    for name, result in results.items():
+        runs = [r["results"][name] for r in reports if name in r["results"]]
+        result["single_call_median_us"] = min(run["single_call_median_us"] for run in runs)
+        result["batch_boxes_per_s"] = max(run["batch_boxes_per_s"] for run in runs)
+    return {"results": results}
 
 
 def compare(before: dict, after: dict) -> list[dict]:
@@ -43,7 +54,7 @@ def table(rows: list[dict]) -> str:
 
 
 def main(argv: list[str]) -> None:
-    before, after = (json.loads(Path(p).read_text()) for p in argv[1:3])
+    before, after = (best([json.loads(Path(p).read_text()) for p in side.split(",")]) for side in argv[1:3])
     text = table(compare(before, after))
     print(text)
     if len(argv) > 3:

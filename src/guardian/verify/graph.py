@@ -176,13 +176,16 @@ def backward(graph: BoundGraph, start: int, objective, relaxations: dict, splits
 
 def _ends_at_first_dense(graph: BoundGraph, i: int, relaxations: dict, splits, coeffs) -> bool:
     """Returns whether what is left of a backward pass that reaches layer i with coefficients `coeffs` alone is an
-    activation with one line per neuron (no slopes per row, no split), then a Dense layer reading the input."""
+    activation with one line per neuron (no slopes per row, no split), then a Dense layer reading the input, with
+    fewer inputs than the pass has rows [M; -M] in M."""
     layer, source = graph.layers[i], graph.inputs[i][0]
     if isinstance(layer, LinearLayer) or relaxations[i].choice is not None or (splits is not None and i in splits):
         return False
     if relaxations[i].lower_slope.ndim != len(graph.shapes[source]) or source == 0:
         return False
-    return isinstance(graph.layers[source - 1], Dense) and graph.inputs[source - 1] == (0,) and coeffs.ndim == 2
+    dense = graph.layers[source - 1]
+    return (isinstance(dense, Dense) and graph.inputs[source - 1] == (0,) and coeffs.ndim == 2
+            and coeffs.shape[0] // 2 > dense.weight.shape[1])  # more rows than inputs: else the plain pass costs less
 
 
 def _through_first_dense(graph: BoundGraph, coeffs, const, relaxation: Relaxation, dense: Dense,

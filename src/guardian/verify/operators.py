@@ -137,8 +137,7 @@ class LinearRule:
     @staticmethod
     def backward(layer, coeffs, in_shapes, out_ndim: int):
         """Returns (coefficients per input (r, *in_shape_j), constant (r,)) of coeffs (r, *out_shape) · output."""
-        const = _trailing_sum(coeffs * jnp.broadcast_to(layer.offset(), coeffs.shape[coeffs.ndim - out_ndim:]), out_ndim)
-        return transpose_inputs(layer, in_shapes, out_ndim, coeffs), const
+        return transpose_inputs(layer, in_shapes, out_ndim, coeffs), _contract(coeffs, layer.offset(), out_ndim)
 
     @staticmethod
     def forms(layer, forms, bounds):
