@@ -191,6 +191,7 @@ def main(argv=None) -> int:
             "interventions_with_assumption_2", "interventions_without_assumption_2", "calibration_misses",
             "calibration_miss_rate", "calibration_misses_in_domain", "calibration_misses_outside_domain",
             "steps_outside_calibration_domain", "calibration_misses_under_run_premises", "clean_estimate_misses",
+            "state_set_misses_with_clean_estimate_within_e",
             "seconds")
     print(json.dumps({k: result[k] for k in keys}, indent=2))
     return 0 if result["violations"] == 0 else 1

@@ -14,7 +14,9 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
     x_t ∈ X̄_t, no intervention or Assumption 2 held) followed by V(x_{t+1}) < 0; calibration misses
     are the steps with x_t ∉ X̄_t, on their own, split by `in_domain` (x_t in the calibration domain,
     the premise of the error bound; None: all steps are) into those inside and outside it, and
-    counted where the run's premises held at every step so far (`run_premises`). With
+    counted where the run's premises held at every step so far (`run_premises`), and apart where the
+    clean estimate was within e of x_t (then x_t ∉ X̄_t is a failure of the verification or of the
+    attack's ε bound, never of the calibration: it must not happen). With
     `error_cell` (the error model's cell of x_t, -1 outside every cell) and `cell_covered` (the clean
     estimate within that cell's e), `error_cells` counts the steps and misses of each cell."""
     trials, horizon = intervened.shape
@@ -55,6 +57,7 @@ def summarize(margins, values, intervened, held, covered, clean_covered, faulted
         "steps_under_run_premises": int(intact.sum()),
         "calibration_misses_under_run_premises": int((intact & ~covered).sum()),
         "clean_estimate_misses": int((~clean_covered).sum()),
+        "state_set_misses_with_clean_estimate_within_e": int((~covered & clean_covered).sum()),
         **({} if error_cell is None else {"error_cells": cell_counts(error_cell, cell_covered)}),
         "fault_steps": int(faulted.sum()),
         "state_set_width": _width_summary(widths, violating),
