@@ -131,6 +131,19 @@ def test_summarize_counts_guarantee_failures_only_under_the_premise_and_calibrat
         "interventions_with_assumption_2": 0}
 
 
+def test_summarize_counts_state_set_misses_whose_clean_estimate_was_within_e_apart():
+    """x ∉ X̄ where the clean estimate was off by more than e is the calibration's event; x ∉ X̄ with the clean
+    estimate within e can only be a verification (or ε-bound) failure, and is counted on its own."""
+    values = np.full((1, 4), 0.5)
+    covered = np.array([[False, False, True]])
+    clean_covered = np.array([[False, True, True]])
+    summary = audit.summarize(values, values, np.zeros((1, 3), bool), np.zeros((1, 3), bool), covered, clean_covered,
+                              np.zeros((1, 3), bool), np.ones((1, 3, 1)), hostile=np.array([False]),
+                              keep_premise=np.array([True]))
+    assert summary["calibration_misses"] == 2 and summary["clean_estimate_misses"] == 1
+    assert summary["state_set_misses_with_clean_estimate_within_e"] == 1
+
+
 def test_the_adversary_sends_a_guarantee_breaking_candidate_first_then_keeps_the_premise_on_request():
     scores = jnp.array([0.5, -0.2, 0.1, jnp.nan])
     premise = jnp.array([True, False, True, False])

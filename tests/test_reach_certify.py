@@ -216,6 +216,7 @@ def test_the_windowed_successor_minima_certify_as_the_exact_ones(axis_certificat
         np.testing.assert_array_equal(ours, theirs)
 
 
+@pytest.mark.slow  # test_a_successor_margin_makes_a_tight_axis_value_certifiable runs by default
 def test_a_successor_margin_makes_a_runway_value_certifiable_on_a_small_grid():
     """The runway's (p_y, θ) system on 57 × 121 nodes (0.5 m × 1.5°): the plain DP's {V >= 0} fails
     along its edge and no level certifies; inflating the successor boxes by 0.15 of a cell (the

@@ -175,6 +175,7 @@ def test_the_table_is_cached_by_its_networks_and_settings(tmp_path):
     assert again.metadata["build_seconds"] > 0
 
 
+@pytest.mark.slow  # full size; test_cell_ranges_hold_sampled_observations_and_estimates runs by default
 def test_published_generator_cells_hold_a_million_sampled_images(shared_dir):
     generator = nn.load(shared_dir / "models" / "taxinet_gan_generator.nnet")
     estimator = nn.load(shared_dir / "models" / "TinyTaxiNet.nnet")

@@ -164,7 +164,8 @@ def test_bab_and_milp_bound_graphs_within_alpha_crown_and_the_milp_range_is_atta
         np.testing.assert_allclose(attained, np.asarray(bound), atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("name, smooth", [("max_pool_cnn", "Tanh"), ("branches_and_joins", "Elu")])
+@pytest.mark.parametrize("name, smooth", [("max_pool_cnn", "Tanh"),
+                                          pytest.param("branches_and_joins", "Elu", marks=pytest.mark.slow)])
 def test_bab_bounds_graphs_with_smooth_activations_and_the_milp_refuses_them(tmp_path, name, smooth):
     """The max-pool and branching ONNX models (Tanh; Elu, Softplus, Sigmoid): bab keeps those relaxed and stays
     sound; the MILP has no exact encoding of them and says so."""

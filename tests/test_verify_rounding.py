@@ -124,7 +124,7 @@ STRUCTURES = st.tuples(st.integers(1, 3), DEPTHS.map(tuple), st.integers(1, 2),
                        st.sampled_from(sorted(ACTIVATIONS)), st.booleans(), st.booleans())
 
 
-@settings(max_examples=6, deadline=None)
+@settings(max_examples=3, deadline=None)  # 60 under -m slow
 @given(STRUCTURES, st.integers(0, 2**31 - 1))
 def test_every_method_holds_the_float32_output_of_cancelling_networks(structure, seed):
     """Eight networks per structure (depths 0-3, widths 1-6; one compile per method): every method's box holds

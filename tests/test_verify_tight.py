@@ -99,7 +99,8 @@ def test_bab_with_a_tolerance_stops_that_close_to_the_milp_range_and_stays_sound
     assert np.all(np.asarray(bab.upper - exact.upper) <= allowed)
 
 
-@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow)])
+@pytest.mark.slow  # full size; test_bab_converges_to_the_milp_range_on_small_relu_networks runs by default
+@pytest.mark.parametrize("seed", [0, 1])
 def test_bab_converges_to_the_milp_range_on_a_taxinet_shaped_network(seed):
     net = _taxinet_shaped(seed)
     x = jax.random.uniform(jax.random.PRNGKey(100 + seed), (128,))
@@ -175,6 +176,7 @@ def test_output_bounds_refuses_an_unknown_method():
         CrownBounder(net, jnp.zeros(1), method="milp")
 
 
+@pytest.mark.slow  # tests/test_refinement.py runs tight bounders jitted in the loop by default
 def test_bounder_with_a_tight_method_jits_vmaps_and_nests_in_crown():
     net = _mlp(jax.random.PRNGKey(6), [12, 16, 8, 2], "relu")  # bab on TinyTaxiNet's shape: the convergence test
     crown = CrownBounder(net, jnp.array([0.5, 1.0]))

@@ -63,7 +63,7 @@ class TaxinetConfig:
     camera_model_block: int = 8  # cells per dimension of the online test's first level
     camera_model_max_blocks: int = 8  # first-level blocks whose cells are tested one by one
     error_region: str = "runway"  # calibrate on |p_y| <= 10 m ("runway") or on its states in Ω* ("safe-set")
-    miss_probability: float = 1e-4  # δ per observation of the "global" and "bands" models
+    miss_probability: float = 1e-4  # δ per observation of the "global" and "bands" models, per cell of "cells"
     heading_bands: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
     error_cells: tuple[tuple[float, ...], tuple[float, ...]] = ((-10.0, -5.0, 0.0, 5.0, 10.0),
                                                                 (-30.0, -15.0, 0.0, 15.0, 30.0))
