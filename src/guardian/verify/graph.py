@@ -193,16 +193,13 @@ def _through_first_dense(graph: BoundGraph, coeffs, const, relaxation: Relaxatio
     """Returns the `Backward` of coeffs (r, m) · f(W x + b) + const with f's relaxation and Dense(W, b) reading the
     input, for mirrored rows coeffs = [M; -M] that no nonlinear layer has touched (they depend on the weights alone).
 
-    The lines' slopes s and intercepts t split into mean and half-gap (the lower line where a coefficient is
-    positive is mean + gap: C s_sel = C s_mean + |C| s_gap), so the per-box terms scale the weight rows instead
+    The lines' slopes s and intercepts t split into mean and half-gap (`Relaxation.halves`: C s_sel = C s_mean +
+    |C| s_gap), so the per-box terms scale the weight rows instead
     of the r x m coefficients: C (s_mean W) + |C| (s_gap W). When C is a constant (a later layer's weight, with
     the weights closed over under jit), a vmapped batch is one matrix product with C and |C|, never an (r, m)
     array per box; the products are taken with M alone: ±M (s_mean W) + |M| (s_gap W).
     """
-    slope_mean = 0.5 * (relaxation.lower_slope + relaxation.upper_slope)
-    slope_gap = 0.5 * (relaxation.lower_slope - relaxation.upper_slope)
-    intercept_mean = 0.5 * (relaxation.lower_intercept + relaxation.upper_intercept)
-    intercept_gap = 0.5 * (relaxation.lower_intercept - relaxation.upper_intercept)
+    slope_mean, slope_gap, intercept_mean, intercept_gap = relaxation.halves()
     center = 0.5 * (graph.upper + graph.lower).reshape(-1)
     radius = 0.5 * (graph.upper - graph.lower).reshape(-1)
     half = coeffs[:coeffs.shape[0] // 2]

@@ -46,6 +46,12 @@ class Relaxation(NamedTuple):
     upper_intercept: jax.Array
     choice: jax.Array | None = None
 
+    def halves(self) -> tuple:
+        """Returns (slope mean, slope half-gap, intercept mean, intercept half-gap): a linear bound with coefficient C
+        takes the lower line where C > 0 and the upper one where C < 0, C s_sel = C s_mean + |C| s_gap."""
+        return (0.5 * (self.lower_slope + self.upper_slope), 0.5 * (self.lower_slope - self.upper_slope),
+                0.5 * (self.lower_intercept + self.upper_intercept), 0.5 * (self.lower_intercept - self.upper_intercept))
+
 
 def negative_slope(layer) -> float:
     """Returns the slope of a ReLU-type activation below 0 (0 for ReLU)."""
@@ -67,14 +73,12 @@ def _contract(coeffs, values, ndim: int):
 def _through_lines(relaxation: Relaxation, coeffs, ndim: int):
     """Returns (coefficients, constant): the lower bound of coeffs (r, *shape) · f(x) as coefficients of x plus a constant (r,).
 
-    The lower line serves where a coefficient is positive and the upper one where negative; in mean/half-gap form,
-    C s_sel = C (s_l + s_u)/2 + |C| (s_l - s_u)/2, so no array of selected lines per row is formed.
+    The lower line serves where a coefficient is positive and the upper one where negative; in mean/half-gap form
+    (`Relaxation.halves`) no array of selected lines per row is formed.
     """
     magnitude = jnp.abs(coeffs)
-    slope_mean = 0.5 * (relaxation.lower_slope + relaxation.upper_slope)
-    slope_gap = 0.5 * (relaxation.lower_slope - relaxation.upper_slope)
-    const = (_contract(coeffs, 0.5 * (relaxation.lower_intercept + relaxation.upper_intercept), ndim)
-             + _contract(magnitude, 0.5 * (relaxation.lower_intercept - relaxation.upper_intercept), ndim))
+    slope_mean, slope_gap, intercept_mean, intercept_gap = relaxation.halves()
+    const = _contract(coeffs, intercept_mean, ndim) + _contract(magnitude, intercept_gap, ndim)
     return coeffs * slope_mean + magnitude * slope_gap, const
 
 
