@@ -93,11 +93,12 @@ class GuardianFilter(SafetyFilter):
         u_nominal. Where every successor box leaves the grid (all Φ = -inf), the score is
         the minimum of V over the successors' part inside the grid instead.
         """
-        phis = self.phis(state_set, controls)
         grid_box = self.value_fn.grid.box
-        inside = jax.vmap(lambda b: b.clip_to(grid_box))(self.successors(state_set, controls))
-        score = jax.lax.cond(jnp.max(phis) > -jnp.inf, lambda: phis,
-                             lambda: self.value_fn.min_over_boxes(inside))
+        successors = self.successors(state_set, controls)
+        inside = jax.vmap(lambda b: b.clip_to(grid_box))(successors)
+        inside_min = self.value_fn.min_over_boxes(inside)  # Φ where the successor box is on the grid
+        phis = jnp.where(jax.vmap(lambda b: b.is_valid() & grid_box.contains_box(b))(successors), inside_min, -jnp.inf)
+        score = jnp.where(jnp.max(phis) > -jnp.inf, phis, inside_min)
         near_best = score >= jnp.max(score) - TIE_TOLERANCE
         centre_value = jax.vmap(lambda b: self.value_fn.interpolate(b.center))(inside)
         by_centre = off_grid | (jnp.max(score) < 0.0)

@@ -246,10 +246,12 @@ class ValueFunction:
             return jnp.min(jnp.where(keep, self.values, jnp.inf))
         table = jnp.asarray(self.range_minima if self.range_minima is not None else range_min_table(self.values))
         length = jnp.maximum(last - first + 1, 1)
-        level = jnp.stack([jnp.sum(length[d] >= 2 ** jnp.arange(table.shape[d])) - 1 for d in range(len(shape))])
-        starts = jnp.stack([first, jnp.maximum(last - 2**level + 1, first)])  # (2, n)
-        picks = starts[_corner_bits(len(shape)), np.arange(len(shape))[None, :]]  # (2^n, n)
-        values = table[(*level,)][tuple(picks.T)]
+        level = 31 - jax.lax.clz(length)  # floor(log2 length): the largest block that fits, < K_d
+        starts = jnp.stack([first, jnp.maximum(last - jnp.left_shift(1, level) + 1, first)])  # (2, n)
+        picks = jnp.where(_corner_bits(len(shape)).astype(bool), starts[1], starts[0])  # (2^n, n)
+        strides = np.cumprod((table.shape + (1,))[:0:-1])[::-1]  # of the flattened table, (2n,)
+        index = level @ strides[:len(shape)] + picks @ strides[len(shape):]  # (2^n,), in bounds
+        values = table.reshape(-1).at[index].get(mode="promise_in_bounds")
         return jnp.where(empty, jnp.inf, jnp.min(values))
 
     # ----- persistence --------------------------------------------------------------------
