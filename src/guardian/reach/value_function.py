@@ -157,10 +157,12 @@ class ValueFunction:
         faces = []
         for d in range(self.grid.ndim):
             others = np.array([j for j in range(self.grid.ndim) if j != d], dtype=int)
-            for bound in (lower[d], upper[d]):
+
+            def face(bound, d=d, others=others):  # the two faces normal to d, vmapped: one program for both
                 slab = self._layer(self.values, d, bound, self.grid.lower[d], self.grid.spacing[d])
-                faces.append(_tensor_min(slab, np.array(self.grid.lower)[others], lower[others], upper[others],
-                                         np.array(self.grid.spacing)[others]))
+                return _tensor_min(slab, np.array(self.grid.lower)[others], lower[others], upper[others],
+                                   np.array(self.grid.spacing)[others])
+            faces.append(jnp.min(jax.vmap(face)(jnp.stack([lower[d], upper[d]]))))
         value = jnp.minimum(jnp.min(jnp.stack(faces)), self._interior_min(lower, upper))
         return jnp.where(inside, value, OFF_GRID_VALUE)
 
@@ -313,11 +315,11 @@ def _tensor_min(block, block_lo, lower, upper, spacing) -> jax.Array:
     """
     result, masks = block, []
     for d in range(block.ndim):
-        bounds = [jnp.expand_dims(ValueFunction._layer(result, d, b, block_lo[d], spacing[d]), d)
-                  for b in (lower[d], upper[d])]
+        layer = lambda b, d=d, result=result: ValueFunction._layer(result, d, b, block_lo[d], spacing[d])
+        bounds = jnp.moveaxis(jax.vmap(layer)(jnp.stack([lower[d], upper[d]])), 0, d)  # both bounds' layers
         nodes = block_lo[d] + jnp.arange(block.shape[d], dtype=block.dtype) * spacing[d]
         masks.append(jnp.concatenate([jnp.ones(2, bool), (nodes >= lower[d]) & (nodes <= upper[d])]))
-        result = jnp.concatenate(bounds + [result], axis=d)
+        result = jnp.concatenate([bounds, result], axis=d)
     return jnp.min(jnp.where(_outer_and(masks), result, jnp.inf))
 
 
