@@ -13,6 +13,16 @@ if os.environ.get("CI"):
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
 
+# Most of the run is XLA compiling (two thirds of it, measured with jax.monitoring), and XLA:CPU's classic loop
+# emitters compile the large programs (filter steps, rollouts) about 30 % faster than its default MLIR fusion
+# emitters. They may order float32 operations differently: on the networks and filters compared, forward passes,
+# CROWN and IBP boxes, V and the filter's controls are the same bit for bit, and α-CROWN's and bab's optimized
+# bounds differ in rounding (each sound; the tests compare bits only between runs under one setting).
+# GUARDIAN_TEST_XLA_DEFAULTS=1 runs the tests on XLA's own defaults. Set before jax starts a backend; workers and
+# subprocesses inherit it.
+if os.environ.get("GUARDIAN_TEST_XLA_DEFAULTS") != "1" and "fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_use_fusion_emitters=false".strip()
+
 
 @pytest.fixture(scope="session", autouse=True)
 def isolated_cache(tmp_path_factory):
