@@ -76,7 +76,27 @@ class GuardianFilter(SafetyFilter):
     def phis(self, state_set: Box, controls: jax.Array) -> jax.Array:
         """Returns Φ(X̄, u) for each of `controls` ((K, m), or (K,) for m = 1), shape (K,): a sound
         lower bound on min V(f(s, u, d)) over s ∈ X̄, d ∈ D (-inf where f(X̄, u, D) leaves the grid)."""
-        return self.value_fn.min_over_boxes(self.successors(state_set, controls))
+        return self._phis_and_inside(state_set, controls)[0]
+
+    def _phis_and_inside(self, state_set: Box, controls: jax.Array) -> tuple:
+        """Returns (Φ (K,), the successor boxes clipped to the grid (leaves (K, n)), min V over each (K,)):
+        Φ is that minimum where the successor box is valid and on the grid (there the clip changes
+        nothing), -inf elsewhere; one minimum per control serves both."""
+        successors, inside = self._clipped_successors(state_set, controls)
+        inside_min = self.value_fn.min_over_boxes(inside)
+        on_grid = jax.vmap(lambda b: b.is_valid() & self.value_fn.grid.box.contains_box(b))(successors)
+        return jnp.where(on_grid, inside_min, -jnp.inf), inside, inside_min
+
+    def _clipped_successors(self, state_set: Box, controls: jax.Array) -> tuple:
+        """Returns (the successor boxes f(X̄, u, D), the same clipped to the grid), leaves (K, n) each."""
+        successors = self.successors(state_set, controls)
+        return successors, jax.vmap(lambda b: b.clip_to(self.value_fn.grid.box))(successors)
+
+    def _search_score(self, state_set: Box, controls: jax.Array) -> tuple:
+        """Returns (the u* search's score per control (K,), the successor boxes clipped to the grid):
+        Φ, or where every Φ is -inf, min V over the clipped successor boxes."""
+        phis, inside, inside_min = self._phis_and_inside(state_set, controls)
+        return jnp.where(jnp.max(phis) > -jnp.inf, phis, inside_min), inside
 
     @compiled_method
     def phi(self, state_set: Box, u: jax.Array) -> jax.Array:
@@ -93,12 +113,7 @@ class GuardianFilter(SafetyFilter):
         u_nominal. Where every successor box leaves the grid (all Φ = -inf), the score is
         the minimum of V over the successors' part inside the grid instead.
         """
-        grid_box = self.value_fn.grid.box
-        successors = self.successors(state_set, controls)
-        inside = jax.vmap(lambda b: b.clip_to(grid_box))(successors)
-        inside_min = self.value_fn.min_over_boxes(inside)  # Φ where the successor box is on the grid
-        phis = jnp.where(jax.vmap(lambda b: b.is_valid() & grid_box.contains_box(b))(successors), inside_min, -jnp.inf)
-        score = jnp.where(jnp.max(phis) > -jnp.inf, phis, inside_min)
+        score, inside = self._search_score(state_set, controls)
         near_best = score >= jnp.max(score) - TIE_TOLERANCE
         centre_value = jax.vmap(lambda b: self.value_fn.interpolate(b.center))(inside)
         by_centre = off_grid | (jnp.max(score) < 0.0)

@@ -35,3 +35,11 @@ class SampledGuardianFilter(GuardianFilter):
             return jnp.min(jax.vmap(self.value_fn.interpolate)(successors.reshape(-1, states.shape[1])))
 
         return jax.vmap(phi)(self.system.as_controls(controls))
+
+    def _search_score(self, state_set: Box, controls: jax.Array) -> tuple:
+        """Returns (the u* search's score (K,), the successor boxes clipped to the grid): the sampled Φ,
+        or where every one is -inf, min V over the clipped successor boxes (computed only then)."""
+        phis = self.phis(state_set, controls)
+        _, inside = self._clipped_successors(state_set, controls)
+        fallback = lambda: jax.vmap(self.value_fn.min_over_box)(inside)
+        return jax.lax.cond(jnp.max(phis) > -jnp.inf, lambda: phis, fallback), inside
