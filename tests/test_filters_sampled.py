@@ -17,6 +17,7 @@ SAMPLED = SampledGuardianFilter(SYSTEM, VALUE_FN, num_controls=7, num_refine=0, 
 PHIS = jax.jit(lambda box, us: (SOUND.phis(box, us), SAMPLED.phis(box, us),
                                 jax.vmap(lambda u: SAMPLED.phi(box, u))(us)))
 SAMPLED_U_STAR = jax.jit(SAMPLED.safe_control)
+SAMPLED_SCORE = jax.jit(lambda box, us: SAMPLED._search_score(box, us)[0])
 
 
 @settings(max_examples=20, deadline=None)
@@ -31,4 +32,6 @@ def test_sound_phi_is_below_the_sampled_phi(p_y, width, heading, heading_width):
     u_star = float(SAMPLED_U_STAR(box, jnp.float32(0.0)))
     lattice = jnp.linspace(SYSTEM.control_lower, SYSTEM.control_upper, 7)
     best = np.asarray(PHIS(box, lattice)[1])
+    if np.max(best) > -np.inf:  # the search's score is the sampled Φ itself wherever one is finite
+        np.testing.assert_array_equal(np.asarray(SAMPLED_SCORE(box, lattice)), best)
     assert float(PHIS(box, jnp.array([u_star]))[1][0]) >= best.max() - 1e-5
