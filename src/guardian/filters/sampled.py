@@ -41,5 +41,5 @@ class SampledGuardianFilter(GuardianFilter):
         or where every one is -inf, min V over the clipped successor boxes (computed only then)."""
         phis = self.phis(state_set, controls)
         _, inside = self._clipped_successors(state_set, controls)
-        fallback = lambda: jax.vmap(self.value_fn.min_over_box)(inside)
+        fallback = lambda: self.value_fn.min_over_boxes(inside)
         return jax.lax.cond(jnp.max(phis) > -jnp.inf, lambda: phis, fallback), inside
