@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import Bounds, LinearConstraint, milp
@@ -40,11 +41,18 @@ def _float64(array) -> np.ndarray:
     return np.asarray(array, dtype=np.float64)
 
 
-def _pre_activation_rounding(net: Network, box: Box, graph: BoundGraph) -> dict:
-    """Returns, per nonlinear layer of `graph`, `rounding_error`'s bound (F + V) at its input node (flat, float64):
-    how far CROWN's float32 intermediate bounds can miss the values they bound."""
+@jax.jit
+def _crown_inputs(net: Network, box: Box) -> tuple[dict, Box, dict]:
+    """Returns, over the flattened input `box` (n,), CROWN's bounds (lower, upper) of each nonlinear layer's input
+    by layer index, CROWN's box of the flattened outputs (m,), and per nonlinear layer `rounding_error`'s bound
+    (F + V) at its input node (flat): how far CROWN's float32 intermediate bounds can miss the values they bound.
+    One program per network structure (the weights are arguments)."""
+    graph = prepare(net, box)
+    relaxed = relax(graph)
+    crown = rows_to_box(backward(graph, graph.output, None, relaxed.relaxations).bound)
     errors = node_rounding_errors(net, box)
-    return {i: _float64(sum(errors[graph.origin[graph.inputs[i][0]]])).reshape(-1) for i in graph.nonlinear}
+    rounding = {i: sum(errors[graph.origin[graph.inputs[i][0]]]).reshape(-1) for i in graph.nonlinear}
+    return relaxed.bounds, crown, rounding
 
 
 class Program(NamedTuple):
@@ -146,13 +154,12 @@ def milp_range(net: Network, box: Box, time_limit: float | None = None, mip_rel_
     no exact encoding (Sigmoid, Tanh, a Clip after the leading ones).
     """
     graph = prepare(net, box)
-    relaxed = relax(graph)
     for i in graph.nonlinear:
         if not isinstance(graph.layers[i], RELU_TYPES + (MaxPool2d,)):
             raise ValueError(f"milp: exact bounds need piecewise-linear layers (ReLU-type activations and max pooling), "
                              f"got {type(graph.layers[i]).__name__}")
-    crown = rows_to_box(backward(graph, graph.output, None, relaxed.relaxations).bound)
-    program = _program(graph, relaxed.bounds, _pre_activation_rounding(net, box, graph))
+    bounds, crown, rounding = _crown_inputs(net, box)
+    program = _program(graph, bounds, {i: _float64(r) for i, r in rounding.items()})
     options = {"mip_rel_gap": mip_rel_gap} | ({} if time_limit is None else {"time_limit": time_limit})
     size, n = crown.lower.shape[0], net.input_size
     lows, highs, argmin, argmax = np.zeros(size), np.zeros(size), np.full((size, n), np.nan), np.full((size, n), np.nan)

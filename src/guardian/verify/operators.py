@@ -99,10 +99,16 @@ def _through_relaxation(relaxation: Relaxation, lower_form, upper_form):
     return lower, upper
 
 
+@jax.jit
+def _linear_jacobians(layer: LinearLayer, zeros: list) -> tuple:
+    """Returns the Jacobians of `layer`'s linear part at `zeros` (its inputs), one program per layer structure."""
+    return jax.jacfwd(layer.linear, argnums=tuple(range(len(zeros))))(*zeros)
+
+
 def _jacobians(layer: LinearLayer, in_shapes) -> list[np.ndarray]:
     """Returns the Jacobian of `layer`'s linear part in each input, (out size, in size) float64."""
     zeros = [jnp.zeros(shape, jnp.float32) for shape in in_shapes]
-    jacobians = jax.jacfwd(layer.linear, argnums=tuple(range(len(in_shapes))))(*zeros)
+    jacobians = _linear_jacobians(layer, zeros)
     out_size = math.prod(jax.eval_shape(layer.linear, *zeros).shape)
     return [np.asarray(j, np.float64).reshape(out_size, -1) for j in jacobians]
 
