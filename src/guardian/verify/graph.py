@@ -23,6 +23,7 @@ backward pass from the node otherwise (auto_LiRPA's `compute_bounds(method="CROW
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -37,10 +38,13 @@ from guardian.verify.linear_bounds import interval_exact
 from guardian.verify.operators import RELU_TYPES, Relaxation, rule
 
 
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["layers", "lower", "upper"],
+                   meta_fields=["inputs", "shapes", "origin"])
 @dataclass(frozen=True)
 class BoundGraph:
     """`layers` reading `inputs` (node 0 the input, layer i gives node i + 1), node `shapes`, over the input box
-    [lower, upper] (shape shapes[0]); `origin[k]` is the node of the original network that node k equals."""
+    [lower, upper] (shape shapes[0]); `origin[k]` is the node of the original network that node k equals. A pytree:
+    the layers and the box are its leaves."""
 
     layers: tuple
     inputs: tuple

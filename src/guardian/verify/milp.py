@@ -42,12 +42,11 @@ def _float64(array) -> np.ndarray:
 
 
 @jax.jit
-def _crown_inputs(net: Network, box: Box) -> tuple[dict, Box, dict]:
-    """Returns, over the flattened input `box` (n,), CROWN's bounds (lower, upper) of each nonlinear layer's input
-    by layer index, CROWN's box of the flattened outputs (m,), and per nonlinear layer `rounding_error`'s bound
-    (F + V) at its input node (flat): how far CROWN's float32 intermediate bounds can miss the values they bound.
-    One program per network structure (the weights are arguments)."""
-    graph = prepare(net, box)
+def _crown_inputs(graph: BoundGraph, net: Network, box: Box) -> tuple[dict, Box, dict]:
+    """Returns, for `graph` (`prepare(net, box)`) over the flattened input `box` (n,), CROWN's bounds (lower, upper)
+    of each nonlinear layer's input by layer index, CROWN's box of the flattened outputs (m,), and per nonlinear
+    layer `rounding_error`'s bound (F + V) at its input node (flat): how far CROWN's float32 intermediate bounds
+    can miss the values they bound. One program per network structure (the weights are arguments)."""
     relaxed = relax(graph)
     crown = rows_to_box(backward(graph, graph.output, None, relaxed.relaxations).bound)
     errors = node_rounding_errors(net, box)
@@ -158,7 +157,7 @@ def milp_range(net: Network, box: Box, time_limit: float | None = None, mip_rel_
         if not isinstance(graph.layers[i], RELU_TYPES + (MaxPool2d,)):
             raise ValueError(f"milp: exact bounds need piecewise-linear layers (ReLU-type activations and max pooling), "
                              f"got {type(graph.layers[i]).__name__}")
-    bounds, crown, rounding = _crown_inputs(net, box)
+    bounds, crown, rounding = _crown_inputs(graph, net, box)
     program = _program(graph, bounds, {i: _float64(r) for i, r in rounding.items()})
     options = {"mip_rel_gap": mip_rel_gap} | ({} if time_limit is None else {"time_limit": time_limit})
     size, n = crown.lower.shape[0], net.input_size
