@@ -37,9 +37,10 @@ def optimize_slopes(graph: BoundGraph, relaxed: Relaxed, objective, slopes: dict
     def bounds(slopes_, betas_):
         return backward(graph, graph.output, objective, with_slopes(graph, relaxed, slopes_), splits, betas_)
 
-    start = bounds(slopes, betas)
-    scales = None if betas is None else {
-        i: jnp.max(jnp.abs(start.coefficients[i]).reshape(start.bound.shape[0], -1), axis=-1).reshape(
+    scales = None
+    if betas is not None:
+        start = bounds(slopes, betas)
+        scales = {i: jnp.max(jnp.abs(start.coefficients[i]).reshape(start.bound.shape[0], -1), axis=-1).reshape(
             (-1,) + (1,) * (b.ndim - 1)) + 1e-6 for i, b in betas.items()}
 
     def unscaled(params):
@@ -67,8 +68,13 @@ def optimize_slopes(graph: BoundGraph, relaxed: Relaxed, objective, slopes: dict
 
     optimizer = optax.adam(optax.exponential_decay(learning_rate, iterations, DECAY))
     params = (slopes, None if betas is None else {i: b / scales[i] for i, b in betas.items()})
-    params, _, best = jax.lax.fori_loop(0, iterations, step, (params, optimizer.init(params), (start, params)))
-    result, params = keep_best(best, bounds(*unscaled(params)), params)
+    if betas is None:  # no bound yet: the first step's replaces it
+        shapes = jax.eval_shape(lambda p: bounds(*unscaled(p)), params)
+        start = jax.tree_util.tree_map(lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), shapes)._replace(
+            bound=jnp.full(shapes.bound.shape, -jnp.inf, shapes.bound.dtype))
+    # step k bounds the slopes after k updates, so iterations + 1 steps bound the start and every kept update
+    # (the last step's update is never bounded, so never kept)
+    _, _, (result, params) = jax.lax.fori_loop(0, iterations + 1, step, (params, optimizer.init(params), (start, params)))
     return (result, *unscaled(params))
 
 
