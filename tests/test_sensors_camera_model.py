@@ -19,6 +19,7 @@ from guardian.sensors.sensor_model import SensorModel
 
 NOISE, STATE = (-1.0, 1.0), ((-2.0, 2.0), (-3.0, 3.0))
 PIXELS = 12
+SETTINGS = {"noise_splits": 4, "rounds": 4, "batch": 2}  # one compiled chunk program for every table here
 
 
 def _dense(key, fan_in, fan_out, scale=1.0):
@@ -68,7 +69,7 @@ def _assert_cells_hold(table, sensor, estimator, cells, states, noise):
 
 def test_cell_ranges_hold_sampled_observations_and_estimates():
     sensor, estimator = _camera(0), _estimator(0)
-    table = build_cell_table(sensor, (8, 12), noise_splits=4, rounds=4, batch=2, estimator=estimator)
+    table = build_cell_table(sensor, (8, 12), **SETTINGS, estimator=estimator)
     assert sensor.clips_state and table.clips_state
     cells, states, noise = _sample_cells(table, sensor, jax.random.PRNGKey(1), 200_000)
     _assert_cells_hold(table, sensor, estimator, cells, states, noise)
@@ -89,7 +90,7 @@ def _pgd(estimator, y, eps, target, steps=20):
 @given(seed=st.integers(0, 2**16), eps=st.sampled_from([0.0, 0.01, 0.05]))
 def test_the_state_set_holds_the_true_state_under_random_and_pgd_attacks(seed, eps):
     sensor, estimator = _camera(seed), _estimator(seed)
-    table = build_cell_table(sensor, (8, 8), noise_splits=4, rounds=4, batch=2, estimator=estimator)
+    table = build_cell_table(sensor, (8, 8), **SETTINGS, estimator=estimator)
     bounder = CellBounder(table, estimator, block=2, max_blocks=8)
     key = jax.random.PRNGKey(seed)
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
@@ -126,7 +127,7 @@ def test_the_two_level_test_gives_the_flat_hull_and_a_coarser_one_on_overflow():
     from guardian.sets import Box
 
     sensor, estimator = _camera(3), _estimator(3)
-    table = build_cell_table(sensor, (10, 10), noise_splits=4, rounds=4, batch=2, estimator=estimator)
+    table = build_cell_table(sensor, (10, 10), **SETTINGS, estimator=estimator)
     wide = CellBounder(table, estimator, block=3, max_blocks=16)  # 16 blocks: never overflows
     narrow = CellBounder(table, estimator, block=3, max_blocks=1)
     y = sensor.observe(jnp.array([0.3, -0.7]), jnp.array([0.1, -0.2]))
@@ -144,7 +145,7 @@ def test_the_two_level_test_gives_the_flat_hull_and_a_coarser_one_on_overflow():
 
 def test_an_observation_no_cell_explains_or_nan_is_a_fault():
     sensor, estimator = _camera(5), _estimator(5)
-    table = build_cell_table(sensor, (6, 6), noise_splits=2, rounds=2, batch=2, estimator=estimator)
+    table = build_cell_table(sensor, (6, 6), **SETTINGS, estimator=estimator)
     bounder = CellBounder(table, estimator, block=2, max_blocks=4)
     impossible = jnp.full((PIXELS,), 5.0)  # outside every cell's pixel range
     nan = jnp.full((PIXELS,), jnp.nan)
@@ -165,9 +166,9 @@ def test_an_observation_no_cell_explains_or_nan_is_a_fault():
 
 def test_the_table_is_cached_by_its_networks_and_settings(tmp_path):
     sensor, estimator = _camera(1), _estimator(1)
-    first, cached = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 4), noise_splits=2, rounds=1)
-    again, cached_again = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 4), noise_splits=2, rounds=1)
-    other, cached_other = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 5), noise_splits=2, rounds=1)
+    first, cached = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 4), **SETTINGS)
+    again, cached_again = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 4), **SETTINGS)
+    other, cached_other = cached_cell_table("test", sensor, estimator, tmp_path, counts=(4, 5), **SETTINGS)
     assert (cached, cached_again, cached_other) == (False, True, False)
     assert other.num_cells == 20
     np.testing.assert_array_equal(first.observation_lower, again.observation_lower)
