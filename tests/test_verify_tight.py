@@ -18,7 +18,7 @@ from guardian.verify.graph import backward, crown_slopes, prepare, relax, rows_t
 TOL = 1e-5  # float32 rounding, relative to 1 + |output|
 
 
-@partial(jax.jit, static_argnames=("method", "rounds", "batch", "tolerance"))
+@partial(jax.jit, static_argnames=("method", "rounds", "batch"))  # a tolerance passed is traced: one bab program
 def _bounds(net, lower, upper, method, rounds=8, batch=8, tolerance=0.0):
     budget = {"rounds": rounds, "batch": batch, "tolerance": tolerance} if method == "bab" else {}
     return output_bounds(net, Box.tree_unflatten(None, (lower, upper)), method, **budget)
@@ -78,7 +78,7 @@ def test_bab_converges_to_the_milp_range_on_small_relu_networks(radius, seed):
     center = jax.random.normal(jax.random.fold_in(key, 1), (3,))
     lower, upper = center - radius, center + radius
     exact = output_bounds(net, Box(lower, upper), "milp")
-    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=128, batch=32), exact)
+    close, gaps = _close_to(_bounds(net, lower, upper, "bab", rounds=128, batch=32, tolerance=0.0), exact)
     assert close, gaps
 
 
