@@ -117,13 +117,15 @@ def _branch(root: Root, relaxed: Relaxed, splits: dict, result, lower, upper) ->
 
 
 def bound_subdomain(root: Root, objective, lower, upper, splits_flat, slopes_flat, betas_flat,
-                    iterations: int, learning_rate):
+                    iterations: int, learning_rate, recompute: bool = True):
     """Returns (bound, slopes (N,), betas (N,), neuron, coordinate, value found) for one objective (m,) on the
     subdomain of the input box [lower, upper] (n,) with split signs `splits_flat` (N,); bound +inf if it
-    is empty; neuron and coordinate are the `_branch` choices."""
+    is empty; neuron and coordinate are the `_branch` choices. Without `recompute` (the root itself), the
+    intermediate bounds are the root's in any dimension."""
     graph = root.graph.with_box(lower.reshape(root.graph.shapes[0]), upper.reshape(root.graph.shapes[0]))
     splits = _split_layers(root, splits_flat)
-    relaxed = relax(graph, within=root.relaxed.bounds, splits=splits, recompute=lower.shape[0] <= INPUT_SPLIT_DIMENSIONS)
+    relaxed = relax(graph, within=root.relaxed.bounds, splits=splits,
+                    recompute=recompute and lower.shape[0] <= INPUT_SPLIT_DIMENSIONS)
     empty = jnp.asarray(False)
     for low, high in relaxed.bounds.values():
         empty = empty | jnp.any(low > high)
@@ -163,7 +165,8 @@ def minimum_by_branching(root: Root, objective, rounds: int, batch: int, iterati
     size = 1 + max(rounds, 1) * batch  # top_k needs at least `batch` slots
     zeros = jnp.zeros((num,), jnp.float32)
     start = bound_subdomain(root, objective, input_lower, input_upper, zeros,
-                            _flat(root, crown_slopes(root.graph, root.relaxed, 1)), zeros, root_iterations, learning_rate)
+                            _flat(root, crown_slopes(root.graph, root.relaxed, 1)), zeros, root_iterations, learning_rate,
+                            recompute=False)
     fields = ("bound", "slopes", "betas", "branch", "coordinate", "found")
     start = start[:3] + (jnp.where(start[3] < 0, start[4], start[3]),) + start[4:]
     pool = {
