@@ -117,11 +117,12 @@ def _rays(state: jax.Array, config: CameraConfig) -> tuple[jax.Array, jax.Array,
     return tuple(forward[i] + a * right[i] + b * up[i] for i in range(3))
 
 
+@partial(jax.jit, static_argnums=2)
 def render(state: jax.Array, key: jax.Array | None, config: CameraConfig = CameraConfig()) -> jax.Array:
     """Returns the anti-aliased grayscale image, shape (height, width), values in [0, 1].
 
     `state` = [p_x (m), p_y (m), θ (rad)]; `key` draws lighting, texture and pixel noise
-    (None: the nominal scene without noise). Jit-able (config static) and vmap-able.
+    (None: the nominal scene without noise). Jitted (one program per config) and vmap-able.
     """
     scene = _scene(key, config)
     dx, dy, dz = _rays(state, config)
