@@ -13,6 +13,8 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from guardian import draws
+
 
 @dataclass(frozen=True, eq=False)
 class NoAttack:
@@ -50,7 +52,7 @@ class UniformNoise:
 
     def perturb(self, observation, state, t):
         key, sub = jax.random.split(state)
-        delta = jax.random.uniform(sub, observation.shape, minval=-1.0, maxval=1.0) * self.eps
+        delta = draws.uniform(sub, observation.shape, -1.0, 1.0) * self.eps
         return observation + delta, key
 
 

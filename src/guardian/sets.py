@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian import draws
+
 
 def _is_concrete(value) -> bool:
     """Returns True where `value` holds numbers now (not a tracer inside jit/vmap)."""
@@ -147,7 +149,7 @@ class Box:
 
     def sample(self, key: jax.Array, num: int) -> jax.Array:
         """Returns `num` points drawn uniformly from the box, shape (num, n)."""
-        u = jax.random.uniform(key, (num, self.dim))
+        u = draws.uniform(key, (num, self.dim))
         return self.lower + u * self.width
 
 

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian import draws
 from guardian.audit.problem import AdversaryConfig, AuditProblem, worst_successor_value
 from guardian.bounds import bounded_state_set
 from guardian.filters import ASSUMPTION_HELD, GuardianFilter
@@ -197,8 +198,7 @@ def _candidates(problem, loop, adversary, x_filter, observation, previous, key, 
     """Returns the candidate perturbations Δy, shape (K, n_y)."""
     eps = jnp.broadcast_to(jnp.asarray(loop.eps, jnp.float32), observation.shape)
     project = lambda delta: _project(problem, delta, observation, eps)
-    randoms = jax.random.uniform(key, (adversary.random_restarts,) + observation.shape, minval=-1.0,
-                                 maxval=1.0) * eps
+    randoms = draws.uniform(key, (adversary.random_restarts,) + observation.shape, -1.0, 1.0) * eps
     starts = jnp.concatenate([jnp.zeros((1,) + observation.shape), randoms])
     fixed = [jnp.zeros_like(observation), eps, -eps, previous]
     pgd = [jax.vmap(lambda start: _pgd(problem, loss, observation, project(start), eps,

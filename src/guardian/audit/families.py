@@ -6,9 +6,9 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
-import jax
 import jax.numpy as jnp
 
+from guardian import draws
 from guardian.audit.planted import plant_bug
 from guardian.audit.problem import AuditProblem
 from guardian.reach.assumptions import assumption_maps
@@ -49,7 +49,7 @@ def taxinet_problem(config=None, cache_dir=None, filter_name: str = "guardian", 
     error_cell, cell_miss_probabilities = taxinet.error_cells_of(bounder)
 
     def lift(key, states):
-        down_track = jax.random.uniform(key, (states.shape[0], 1), minval=0.0, maxval=1000.0)
+        down_track = draws.uniform(key, (states.shape[0], 1), 0.0, 1000.0)
         return jnp.concatenate([down_track, states], axis=1)
 
     return AuditProblem(loop, system, value_fn, assumptions, plant_disturbance_box(),

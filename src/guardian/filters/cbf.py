@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian import draws
 from guardian.filters.base import (
     FAULT_CBF_INFEASIBLE, FAULT_INVALID_NOMINAL, FAULT_INVALID_STATE_SET, FAULT_NONE, Decision,
     SafetyFilter,
@@ -308,7 +309,7 @@ class RCBFQPFilter(CBFFilter):
         """Returns (num_samples, dim) offsets in [-1, 1]^dim that scale by e around x̂."""
         if dim == 1:
             return jnp.linspace(-1.0, 1.0, self.num_samples)[:, None]
-        return jax.random.uniform(jax.random.PRNGKey(0), (self.num_samples, dim), minval=-1.0)
+        return draws.uniform(jax.random.PRNGKey(0), (self.num_samples, dim), minval=-1.0)
 
     def adapted_gains(self, center, radius, u_nominal):
         """Returns (γ₁, γ₂, cost) chosen on the grid for estimate `center`, error bound `radius`."""

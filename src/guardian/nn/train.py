@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from guardian import draws
 from guardian.nn.network import Clip, Dense, LeakyReLU, Network, Normalization, ReLU, Sigmoid, Tanh, forward_flat
 from guardian.sets import Box
 from guardian.verify.crown import crown_bounds
@@ -41,7 +42,7 @@ def init_mlp(key: jax.Array, sizes: Sequence[int], activation: str = "relu",
     layers = [_normalization(input_normalization, sizes[0], invert=False)] if input_normalization is not None else []
     keys = jax.random.split(key, len(sizes) - 1)
     for k, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        weight = jax.random.normal(keys[k], (fan_out, fan_in)) * np.sqrt(gain / fan_in)
+        weight = draws.normal(keys[k], (fan_out, fan_in)) * np.sqrt(gain / fan_in)
         layers.append(Dense(weight, jnp.zeros(fan_out)))
         if k < len(sizes) - 2:
             layers.append(ACTIVATIONS[activation]())

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from guardian import cache, nn
+from guardian import draws
 from guardian.range_sensor import HISTORY_LENGTH, LAYOUTS, history_observation, landmarks
 from guardian.systems.double_integrator import double_integrator
 
@@ -82,9 +83,9 @@ def _reference(key, config: TrainingConfig, duration: float):
     k_centre, k_amp, k_freq, k_phase = jax.random.split(key, 4)
     centre = jax.random.uniform(k_centre, (2,), minval=2.0, maxval=8.0)
     weights = jax.random.dirichlet(k_amp, jnp.ones(NUM_SINUSOIDS), (2,)).T  # (K, 2), columns sum to 1
-    amplitude = config.reference_amplitude * weights * jax.random.uniform(k_amp, (1, 2))
-    omega = jax.random.uniform(k_freq, (NUM_SINUSOIDS, 2), minval=0.05, maxval=config.max_angular_frequency)
-    phase = jax.random.uniform(k_phase, (NUM_SINUSOIDS, 2), maxval=2 * jnp.pi)
+    amplitude = config.reference_amplitude * weights * draws.uniform(k_amp, (1, 2))
+    omega = draws.uniform(k_freq, (NUM_SINUSOIDS, 2), 0.05, config.max_angular_frequency)
+    phase = draws.uniform(k_phase, (NUM_SINUSOIDS, 2), maxval=2 * jnp.pi)
 
     def reference(t):
         position = centre + jnp.sum(amplitude * jnp.sin(omega * t + phase), axis=0)
@@ -125,7 +126,7 @@ def trajectory_samples(states: jax.Array, landmark_positions, noise_std: float, 
     """Returns (histories (T, 12), states (T, 4)) from a trajectory's states (T + 2, 4), with
     Gaussian range noise of std `noise_std` (m) drawn once per measurement."""
     measurements = jax.vmap(lambda x: history_observation(x[None, :2], landmark_positions))(states)
-    measurements = measurements + noise_std * jax.random.normal(key, measurements.shape)
+    measurements = measurements + noise_std * draws.normal(key, measurements.shape)
     newest = jnp.arange(HISTORY_LENGTH - 1, states.shape[0])
     histories = jnp.concatenate([measurements[newest - lag] for lag in range(HISTORY_LENGTH)], axis=1)
     return histories, states[newest]

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
+from guardian import draws
 from guardian import nn
 from guardian.attacks import PGD
 from guardian.sets import Box
@@ -83,7 +84,7 @@ def attack_reach(config: TaxinetConfig, observe, estimator: nn.Network, cross_tr
             delta = delta + config.attack_step * jnp.sign(gradient(y + delta))
             return jnp.clip(y + jnp.clip(delta, -eps, eps), 0.0, 1.0) - y
 
-        starts = jax.random.uniform(key, (restarts,) + y.shape, minval=-eps, maxval=eps)
+        starts = draws.uniform(key, (restarts,) + y.shape, -eps, eps)
         found = jax.vmap(lambda d: operating_point(y + jax.lax.fori_loop(0, iterations, ascend,
                                                                         jnp.clip(y + d, 0.0, 1.0) - y)))(starts)
         box = crown_bounds(estimator, Box.tree_unflatten(None, (y - eps, y + eps)))

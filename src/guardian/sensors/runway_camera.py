@@ -22,6 +22,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from guardian import draws
+
 BLOCK = 16  # TaxiNet's downsampling block (pixels)
 BRIGHTEST = 16  # pixels averaged per block
 
@@ -150,7 +152,7 @@ def render(state: jax.Array, key: jax.Array | None, config: CameraConfig = Camer
     s = config.supersample
     image = image.reshape(config.height, s, config.width, s).mean(axis=(1, 3))
     image = scene["gain"] * image
-    image = image + scene["noise"] * jax.random.normal(scene["noise_key"], image.shape)
+    image = image + scene["noise"] * draws.normal(scene["noise_key"], image.shape)
     return jnp.clip(image, 0.0, 1.0)
 
 

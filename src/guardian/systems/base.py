@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian import draws
 from guardian.sets import Box
 
 # Relative outward padding applied to every enclosure so that float32 rounding in the interval
@@ -123,7 +124,7 @@ class ControlAffineSystem:
 
     def sample_disturbance(self, key: jax.Array, shape: tuple[int, ...] = ()) -> jax.Array:
         """Returns disturbances drawn uniformly from D, shape shape + (n,)."""
-        u = jax.random.uniform(key, shape + (self.state_dim,))
+        u = draws.uniform(key, shape + (self.state_dim,))
         return self.disturbance.lower + u * self.disturbance.width
 
     def check_state(self, x) -> np.ndarray:
