@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from guardian import audit
+from guardian import audit, draws
 from guardian.audit import adversary
 from guardian.audit.summary import _width_summary
 from guardian.scenarios.scalar import ScalarConfig
@@ -168,8 +168,8 @@ def test_the_assumption_2_penalty_vanishes_only_where_the_node_check_passes():
     penalty = adversary._assumption_2_penalty(maps)
     key = jax.random.PRNGKey(0)
     grid_lo, grid_hi = jnp.array([-1.0, -6.0]), jnp.array([11.0, 6.0])
-    lower = jax.random.uniform(key, (300, 2), minval=grid_lo, maxval=grid_hi)
-    upper = jnp.minimum(lower + 3.0 * jax.random.uniform(jax.random.fold_in(key, 1), (300, 2)), grid_hi)
+    lower = draws.uniform(key, (300, 2), minval=grid_lo, maxval=grid_hi)
+    upper = jnp.minimum(lower + 3.0 * draws.uniform(jax.random.fold_in(key, 1), (300, 2)), grid_hi)
     box = lambda lo, hi: Box.tree_unflatten(None, (lo, hi))
     penalties = np.asarray(jax.jit(jax.vmap(lambda lo, hi: penalty(box(lo, hi))))(lower, upper))
     held = np.asarray(jax.jit(jax.vmap(lambda lo, hi: maps.assumption_2(box(lo, hi))))(lower, upper))

@@ -11,6 +11,7 @@ from onnx import TensorProto, helper, numpy_helper
 from onnx.reference import ReferenceEvaluator
 
 import guardian.nn as gnn
+from guardian import draws
 from guardian.nn import Conv2d, Dense, Normalization
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
@@ -130,7 +131,7 @@ def test_public_taxinet_models_load():
     if not (REFERENCE / "tiny_taxinet.onnx").exists():
         pytest.skip("../shared/reference/nnv not found")
     reference = gnn.load(REFERENCE / "tiny_taxinet.onnx")
-    images = jax.random.uniform(jax.random.PRNGKey(0), (256, 128))
+    images = draws.uniform(jax.random.PRNGKey(0), (256, 128))
     np.testing.assert_allclose(gnn.forward(taxinet, images), gnn.forward(reference, images), rtol=1e-5, atol=1e-5)
     generator = gnn.load(MODELS / "taxinet_gan_generator.nnet")
     assert generator.input_shape == (4,) and generator.output_shape == (128,)

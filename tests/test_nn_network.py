@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from guardian import draws
 from guardian.nn import (
     Clip, Conv2d, Dense, Flatten, LeakyReLU, Network, Normalization, ReLU, Reshape, Sigmoid, Tanh, forward, forward_flat,
 )
@@ -30,10 +31,10 @@ def _small_cnn():
     k1, k2, k3 = jax.random.split(key, 3)
     return Network((
         Normalization(2.0, -1.0),
-        Conv2d(jax.random.normal(k1, (3, 2, 3, 2)), jnp.arange(3.0), (2, 1), ((1, 0), (2, 1))),
+        Conv2d(draws.normal(k1, (3, 2, 3, 2)), jnp.arange(3.0), (2, 1), ((1, 0), (2, 1))),
         LeakyReLU(0.1),
         Flatten(),
-        Dense(jax.random.normal(k2, (4, 3 * 2 * 7)), jax.random.normal(k3, (4,))),
+        Dense(draws.normal(k2, (4, 3 * 2 * 7)), draws.normal(k3, (4,))),
         Tanh(),
         Reshape((2, 2)),
     ), (2, 5, 5))
@@ -63,7 +64,7 @@ def test_activations_and_elementwise_layers():
 def test_forward_single_and_batch_and_jit():
     net = _small_cnn()
     assert net.input_shape == (2, 5, 5) and net.output_shape == (2, 2) and net.output_size == 4
-    xs = jax.random.normal(jax.random.PRNGKey(1), (7, 2, 5, 5))
+    xs = draws.normal(jax.random.PRNGKey(1), (7, 2, 5, 5))
     batch = forward(net, xs)
     assert batch.shape == (7, 2, 2)
     np.testing.assert_allclose(forward(net, xs[3]), batch[3], rtol=1e-5, atol=1e-5)

@@ -7,13 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from guardian import draws
 from guardian.nn import ErrorCalibration, Normalization, calibrate_error, forward, init_mlp, train_regression
 from guardian.sets import Box
 from guardian.verify import ibp_bounds
 
 
 def _data(num=512):
-    x = jax.random.uniform(jax.random.PRNGKey(0), (num, 2), minval=-2, maxval=2) + jnp.array([10.0, 0.0])
+    x = draws.uniform(jax.random.PRNGKey(0), (num, 2), minval=-2, maxval=2) + jnp.array([10.0, 0.0])
     y = jnp.stack([jnp.sin(x[:, 0]) + 0.5 * x[:, 1], x[:, 0] * 0.1 + 3.0], axis=1)
     return x, y
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings, strategies as st
 
-from guardian import nn
+from guardian import draws, nn
 from guardian.filters import GuardianFilter
 from guardian.range_sensor import (condition_number, fisher_information, history_observation, landmarks,
                                    layout_spec, least_squares_shift, range_jacobian, ranges, stationary_observation)
@@ -233,7 +233,7 @@ def test_crown_state_set_contains_every_attacked_estimate(px, py, seed):
         bounder = CrownBounder(net, np.zeros(4, np.float32))
         y = stationary_observation(jnp.array([px, py]), jnp.asarray(landmarks(layout)))
         box = bounder.bounds(y, CONFIG.eps)
-        deltas = jax.random.uniform(jax.random.PRNGKey(seed), (256, 12), minval=-CONFIG.eps, maxval=CONFIG.eps)
+        deltas = draws.uniform(jax.random.PRNGKey(seed), (256, 12), minval=-CONFIG.eps, maxval=CONFIG.eps)
         deltas = jnp.concatenate([deltas, CONFIG.eps * jnp.sign(deltas[:64])])
         estimates = net(y + deltas)
         assert bool(jnp.all(jax.vmap(box.inflate(1e-4).contains)(estimates)))

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from guardian import nn
+from guardian import draws, nn
 from guardian.filters import GuardianFilter
 from guardian.filters.base import FAULT_INVALID_STATE_SET
 from guardian.nn import Clip, Dense, Network, ReLU, forward_flat
@@ -24,7 +24,7 @@ SETTINGS = {"noise_splits": 4, "rounds": 4, "batch": 2}  # one compiled chunk pr
 
 def _dense(key, fan_in, fan_out, scale=1.0):
     k1, k2 = jax.random.split(key)
-    return Dense(scale * jax.random.normal(k1, (fan_out, fan_in)) / np.sqrt(fan_in), 0.3 * jax.random.normal(k2, (fan_out,)))
+    return Dense(scale * draws.normal(k1, (fan_out, fan_in)) / np.sqrt(fan_in), 0.3 * draws.normal(k2, (fan_out,)))
 
 
 def _camera(seed: int) -> SensorModel:
@@ -52,8 +52,8 @@ def _sample_cells(table, sensor, key, num):
     upper = np.minimum(upper, np.asarray(sensor.state_upper))
     k1, k2, k3 = jax.random.split(key, 3)
     cells = jax.random.randint(k1, (num,), 0, table.num_cells)
-    states = jnp.asarray(lower)[cells] + jax.random.uniform(k2, (num, 2)) * jnp.asarray(upper - lower)[cells]
-    noise = jax.random.uniform(k3, (num, sensor.noise_dim), minval=jnp.asarray(sensor.noise_lower),
+    states = jnp.asarray(lower)[cells] + draws.uniform(k2, (num, 2)) * jnp.asarray(upper - lower)[cells]
+    noise = draws.uniform(k3, (num, sensor.noise_dim), minval=jnp.asarray(sensor.noise_lower),
                                maxval=jnp.asarray(sensor.noise_upper))
     return np.asarray(cells), states, noise
 
@@ -95,12 +95,12 @@ def test_the_state_set_holds_the_true_state_under_random_and_pgd_attacks(seed, e
     key = jax.random.PRNGKey(seed)
     k1, k2, k3, k4, k5 = jax.random.split(key, 5)
     num = 64
-    states = jax.random.uniform(k1, (num, 2), minval=-1.3, maxval=1.3) * jnp.array([2.0, 3.0])  # some beyond the domain
-    noise = jax.random.uniform(k2, (num, 2), minval=-0.5, maxval=0.5)
+    states = draws.uniform(k1, (num, 2), minval=-1.3, maxval=1.3) * jnp.array([2.0, 3.0])  # some beyond the domain
+    noise = draws.uniform(k2, (num, 2), minval=-0.5, maxval=0.5)
     clean = jax.vmap(sensor.observe)(states, noise)
-    signs = jnp.sign(jax.random.normal(k3, clean.shape))
+    signs = jnp.sign(draws.normal(k3, clean.shape))
     random_attack = jnp.clip(clean + eps * signs, 0.0, 1.0)
-    targets = 5.0 * jax.random.normal(k4, (num, 2))
+    targets = 5.0 * draws.normal(k4, (num, 2))
     pgd_attack = jax.vmap(lambda y, t: _pgd(estimator, y, eps, t))(clean, targets)
     bounds = jax.jit(jax.vmap(bounder.bounds, in_axes=(0, None)))
     for attacked in (random_attack, pgd_attack):

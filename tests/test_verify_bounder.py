@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import guardian.nn as gnn
+from guardian import draws
 from guardian.sets import Box
 from guardian.verify import CrownBounder, crown_bounds, ibp_bounds
 from guardian.verify.rounding import rounding_error
@@ -41,7 +42,7 @@ def test_jit_vmap_and_per_input_eps():
     jitted = jax.jit(bounder.bounds)(y, eps)
     eager = bounder.bounds(y, eps)
     np.testing.assert_allclose(jitted.lower, eager.lower, rtol=1e-5, atol=1e-6)
-    ys = jax.random.normal(jax.random.PRNGKey(1), (5, 4))
+    ys = draws.normal(jax.random.PRNGKey(1), (5, 4))
     batch = jax.jit(jax.vmap(bounder.bounds, in_axes=(0, None)))(ys, 0.05)
     assert batch.lower.shape == (5, 2)
     np.testing.assert_allclose(batch.upper[2], bounder.bounds(ys[2], 0.05).upper, rtol=1e-5, atol=1e-6)
@@ -77,9 +78,9 @@ def test_validation_outside_jit_and_nan_inside_jit():
 def test_taxinet_bounder_with_input_clipping():
     net = gnn.load(MODELS / "TinyTaxiNet.nnet")
     bounder = CrownBounder(net, jnp.array([1.5, 12.0]))
-    image = jax.random.uniform(jax.random.PRNGKey(0), (128,))
+    image = draws.uniform(jax.random.PRNGKey(0), (128,))
     image = image.at[:10].set(0.0)  # pixels at the clip limit: the eps-ball reaches outside [0, 1]
     box = jax.jit(bounder.bounds)(image, 0.021)
-    noise = jax.random.uniform(jax.random.PRNGKey(1), (512, 128), minval=-0.021, maxval=0.021)
+    noise = draws.uniform(jax.random.PRNGKey(1), (512, 128), minval=-0.021, maxval=0.021)
     outputs = gnn.forward(net, image + noise)
     assert np.all(outputs >= box.lower) and np.all(outputs <= box.upper)

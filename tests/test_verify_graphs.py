@@ -11,6 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import guardian.nn as gnn
+from guardian import draws
 from guardian.nn import (AveragePool2d, Conv2d, Dense, Flatten, GlobalAveragePool, MaxPool2d, Network, Pad, ReLU,
                          forward_flat)
 from guardian.sets import Box
@@ -32,14 +33,14 @@ def _load(tmp_path, name, seed):
 @given(radius=st.floats(0.005, 1.0), seed=st.integers(0, 2**16))
 def test_graph_outputs_stay_in_bounds(tmp_path, name, radius, seed):
     net = _load(tmp_path, name, seed)
-    center = jax.random.normal(jax.random.PRNGKey(seed), (net.input_size,))
+    center = draws.normal(jax.random.PRNGKey(seed), (net.input_size,))
     _check(net, center, radius * jnp.ones(net.input_size), seed)
 
 
 def test_a_skip_connection_sums_both_branches_exactly():
     """y = W2 relu(W1 x) + x with every ReLU active on the box: an affine map, whose range CROWN gets exactly."""
     key = jax.random.PRNGKey(5)
-    w1, w2 = jax.random.normal(key, (4, 3)), jax.random.normal(jax.random.fold_in(key, 1), (3, 4))
+    w1, w2 = draws.normal(key, (4, 3)), draws.normal(jax.random.fold_in(key, 1), (3, 4))
     net = Network((Dense(w1, 10.0 * jnp.ones(4)), ReLU(), Dense(w2, jnp.zeros(3)), gnn.Add()), (3,),
                   ((0,), (1,), (2,), (3, 0)))
     center, radius = jnp.array([0.1, -0.2, 0.3]), jnp.array([0.05, 0.1, 0.02])
@@ -56,7 +57,7 @@ def test_a_skip_connection_sums_both_branches_exactly():
 def _relaxation_gaps(layer, lower, upper, key):
     """Returns (max pool - lower line, upper line - max pool) at random points and both corners of [lower, upper]."""
     choice, (lower_slope, lower_intercept, upper_slope, upper_intercept) = max_pool_relaxation(layer, lower, upper)
-    x = lower + (upper - lower) * jax.random.uniform(key, (256,) + lower.shape)
+    x = lower + (upper - lower) * draws.uniform(key, (256,) + lower.shape)
     x = x.at[0].set(lower).at[1].set(upper)
     y = jax.vmap(layer)(x)
     assert y.shape[1:] == choice.shape[:-1]
@@ -69,20 +70,20 @@ def _relaxation_gaps(layer, lower, upper, key):
 @given(seed=st.integers(0, 2**16), width=st.floats(1e-4, 3.0))
 def test_max_pool_relaxation_encloses_the_max(kernel, stride, pad, seed, width):
     keys = jax.random.split(jax.random.PRNGKey(seed), 3)
-    lower = jax.random.normal(keys[0], (2, 5, 6))
-    upper = lower + width * jax.random.uniform(keys[1], lower.shape)
+    lower = draws.normal(keys[0], (2, 5, 6))
+    upper = lower + width * draws.uniform(keys[1], lower.shape)
     below, above = _relaxation_gaps(MaxPool2d(kernel, stride, ((pad, pad), (pad, pad))), lower, upper, keys[2])
     assert np.all(np.asarray(below) >= -1e-6) and np.all(np.asarray(above) >= -1e-6)
 
 
 def _global_pool_chain(key):
-    return Network((Conv2d(jax.random.normal(key, (3, 1, 3, 3)), jnp.zeros(3)), ReLU(), GlobalAveragePool(), Flatten(),
-                    Dense(jax.random.normal(key, (2, 3)), jnp.zeros(2))), (1, 4, 4))
+    return Network((Conv2d(draws.normal(key, (3, 1, 3, 3)), jnp.zeros(3)), ReLU(), GlobalAveragePool(), Flatten(),
+                    Dense(draws.normal(key, (2, 3)), jnp.zeros(2))), (1, 4, 4))
 
 
 def _pad_pool_chain(key):
-    return Network((Pad(((0, 0), (1, 1), (0, 1)), 0.2, (1, 4, 4)), Conv2d(jax.random.normal(key, (2, 1, 3, 3)), jnp.zeros(2)),
-                    ReLU(), AveragePool2d((2, 2), (1, 1)), Flatten(), Dense(jax.random.normal(key, (2, 12)), jnp.zeros(2))),
+    return Network((Pad(((0, 0), (1, 1), (0, 1)), 0.2, (1, 4, 4)), Conv2d(draws.normal(key, (2, 1, 3, 3)), jnp.zeros(2)),
+                    ReLU(), AveragePool2d((2, 2), (1, 1)), Flatten(), Dense(draws.normal(key, (2, 12)), jnp.zeros(2))),
                    (1, 4, 4))
 
 
@@ -105,7 +106,7 @@ def _tight_within_crown_and_sound(net, methods, given: dict | None = None) -> di
 
 def _radius_box(net) -> Box:
     """Returns the test box: radius 0.05 about a uniform random centre (seed 8)."""
-    center = jax.random.uniform(jax.random.PRNGKey(8), (net.input_size,))
+    center = draws.uniform(jax.random.PRNGKey(8), (net.input_size,))
     return Box(center - 0.05, center + 0.05)
 
 
@@ -122,18 +123,18 @@ def test_alpha_crown_on_pooling_chains_and_graphs(tmp_path):
 def _pooled_residual(key):
     """Returns conv -> ReLU -> max pool 2x2 -> [conv -> ReLU] + the pooled node -> flatten -> dense 2 on 1x4x6."""
     keys = jax.random.split(key, 3)
-    conv = lambda k, c_in: Conv2d(jax.random.normal(k, (2, c_in, 3, 3)) / 3.0, 0.1 * jnp.ones(2), (1, 1), ((1, 1), (1, 1)))
+    conv = lambda k, c_in: Conv2d(draws.normal(k, (2, c_in, 3, 3)) / 3.0, 0.1 * jnp.ones(2), (1, 1), ((1, 1), (1, 1)))
     layers = (conv(keys[0], 1), ReLU(), MaxPool2d((2, 2), (2, 2)), conv(keys[1], 2), ReLU(), gnn.Add(), Flatten(),
-              Dense(jax.random.normal(keys[2], (2, 12)), jnp.zeros(2)))
+              Dense(draws.normal(keys[2], (2, 12)), jnp.zeros(2)))
     return Network(layers, (1, 4, 6), ((0,), (1,), (2,), (3,), (4,), (5, 3), (6,), (7,)))
 
 
 def _branches(key):
     """Returns two branches of x (3,), LeakyReLU(Dense) and ReLU(Dense), joined by Sub and Concat, then Dense 2."""
     keys = jax.random.split(key, 5)
-    layers = (Dense(jax.random.normal(keys[0], (4, 3)), jax.random.normal(keys[1], (4,))), gnn.LeakyReLU(0.1),
-              Dense(jax.random.normal(keys[2], (4, 3)), jnp.zeros(4)), ReLU(), gnn.Sub(), gnn.Concat(0, 3),
-              Dense(jax.random.normal(keys[3], (2, 12)) * 0.5, jax.random.normal(keys[4], (2,))))
+    layers = (Dense(draws.normal(keys[0], (4, 3)), draws.normal(keys[1], (4,))), gnn.LeakyReLU(0.1),
+              Dense(draws.normal(keys[2], (4, 3)), jnp.zeros(4)), ReLU(), gnn.Sub(), gnn.Concat(0, 3),
+              Dense(draws.normal(keys[3], (2, 12)) * 0.5, draws.normal(keys[4], (2,))))
     return Network(layers, (3,), ((0,), (1,), (0,), (3,), (2, 4), (2, 5, 4), (6,)))
 
 
@@ -188,7 +189,7 @@ def test_bab_and_milp_on_pooling_and_matmul_chains(tmp_path, name):
 def test_bounder_on_a_residual_network_jits_and_vmaps(tmp_path):
     net = _load(tmp_path, "residual_cnn", 1)
     bounder = CrownBounder(net, jnp.full((2,), 0.01))
-    observations = jax.random.uniform(jax.random.PRNGKey(7), (4, net.input_size))
+    observations = draws.uniform(jax.random.PRNGKey(7), (4, net.input_size))
     boxes = jax.jit(jax.vmap(bounder.bounds, in_axes=(0, None)))(observations, 0.02)
     single = bounder.bounds(observations[2], 0.02)
     np.testing.assert_allclose(boxes.lower[2], single.lower, rtol=1e-5, atol=1e-5)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import guardian.nn as gnn
+from guardian import draws
 from guardian.sets import Box
 from guardian.verify import crown_bounds, ibp_bounds
 
@@ -75,7 +76,7 @@ def test_sigmoid_tanh_sound_and_at_most_5_percent_wider(case):
         np.testing.assert_allclose(ibp.upper, sub["ibp_upper"], rtol=0, atol=atol)
         # Sound: every sampled output of the eps-ball lies inside our bounds.
         x = np.asarray(case["x"], np.float32)
-        points = x + sub["eps"] * jax.random.uniform(jax.random.PRNGKey(0), (4096, x.size), minval=-1, maxval=1)
+        points = x + sub["eps"] * draws.uniform(jax.random.PRNGKey(0), (4096, x.size), minval=-1, maxval=1)
         outputs = gnn.forward_flat(net, points)
         assert np.all(outputs >= crown.lower - atol) and np.all(outputs <= crown.upper + atol)
         ratio = np.mean((crown.upper - crown.lower) / (np.asarray(sub["crown_upper"]) - np.asarray(sub["crown_lower"])))

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.special import expit
 
-from guardian import nn
+from guardian import draws, nn
 from guardian.bounds import MonotoneBounder
 from guardian.nn import Dense, Elu, LeakyReLU, Network, Normalization, ReLU, Sigmoid, Softplus, Tanh, forward_flat
 from guardian.sets import Box
@@ -169,7 +169,7 @@ def _landmark_observations(layout: str, num: int):
     if not model_path(layout).exists():
         pytest.skip("committed weights are absent")
     net, _ = nn.load_native(model_path(layout))
-    positions = jax.random.uniform(jax.random.PRNGKey(1), (num, 2), minval=0.5, maxval=9.5)
+    positions = draws.uniform(jax.random.PRNGKey(1), (num, 2), minval=0.5, maxval=9.5)
     return net, jax.vmap(lambda p: stationary_observation(p, jnp.asarray(landmarks(layout))))(positions)
 
 
@@ -177,7 +177,7 @@ def _tiny_taxinet_images(num: int):
     if not (MODELS / "TinyTaxiNet.nnet").is_file():
         pytest.skip(f"{MODELS / 'TinyTaxiNet.nnet'} is not present")
     net = nn.load(MODELS / "TinyTaxiNet.nnet")
-    return net, jax.random.uniform(jax.random.PRNGKey(2), (num, 128))
+    return net, draws.uniform(jax.random.PRNGKey(2), (num, 128))
 
 
 def test_the_runway_estimator_holds_its_output_at_point_boxes():

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from guardian import draws
 from guardian.nn import (Clip, Conv2d, Dense, Elu, Flatten, LeakyReLU, Network, Normalization, ReLU, Reshape, Sigmoid,
                          Softplus, Tanh, forward_flat)
 from guardian.sets import Box
@@ -22,8 +23,8 @@ def _mlp(key, sizes, activation):
     layers, keys = [], jax.random.split(key, len(sizes))
     for k, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
         weight_key, bias_key = jax.random.split(keys[k])
-        layers.append(Dense(jax.random.normal(weight_key, (fan_out, fan_in)) * 1.5 / np.sqrt(fan_in),
-                            0.5 * jax.random.normal(bias_key, (fan_out,))))
+        layers.append(Dense(draws.normal(weight_key, (fan_out, fan_in)) * 1.5 / np.sqrt(fan_in),
+                            0.5 * draws.normal(bias_key, (fan_out,))))
         if k < len(sizes) - 2:
             layers.append(ACTIVATIONS[activation]())
     return Network(tuple(layers), (sizes[0],))
@@ -32,14 +33,14 @@ def _mlp(key, sizes, activation):
 def _cnn(key, activation):
     k1, k2, k3, k4 = jax.random.split(key, 4)
     layers = (
-        Conv2d(jax.random.normal(k1, (3, 1, 3, 3)) * 0.5, 0.1 * jax.random.normal(k2, (3,)), (1, 1), ((1, 1), (1, 1))),
+        Conv2d(draws.normal(k1, (3, 1, 3, 3)) * 0.5, 0.1 * draws.normal(k2, (3,)), (1, 1), ((1, 1), (1, 1))),
         ACTIVATIONS[activation](),
-        Conv2d(jax.random.normal(k3, (2, 3, 3, 3)) * 0.3, jnp.zeros(2), (2, 2), ((1, 0), (0, 1))),
+        Conv2d(draws.normal(k3, (2, 3, 3, 3)) * 0.3, jnp.zeros(2), (2, 2), ((1, 0), (0, 1))),
         ACTIVATIONS[activation](),
         Flatten(),
     )
     size = 2 * 3 * 4
-    return Network(layers + (Dense(jax.random.normal(k4, (2, size)) / np.sqrt(size), jnp.zeros(2)),), (1, 6, 8))
+    return Network(layers + (Dense(draws.normal(k4, (2, size)) / np.sqrt(size), jnp.zeros(2)),), (1, 6, 8))
 
 
 def _pgd_extremes(net, box, key):
@@ -93,8 +94,8 @@ DRAWS = dict(radius=st.floats(0.005, 2.0), seed=st.integers(0, 2**16))
 def test_mlp_outputs_stay_in_bounds(inputs, hidden, activation, radius, seed):
     key = jax.random.PRNGKey(seed)
     net = _mlp(key, [inputs, *hidden, 3], activation)
-    center = jax.random.normal(jax.random.fold_in(key, 1), (inputs,))
-    radii = radius * jax.random.uniform(jax.random.fold_in(key, 2), (inputs,), minval=0.2, maxval=1.0)
+    center = draws.normal(jax.random.fold_in(key, 1), (inputs,))
+    radii = radius * draws.uniform(jax.random.fold_in(key, 2), (inputs,), minval=0.2, maxval=1.0)
     _check(net, center, radii, seed)
 
 
@@ -104,14 +105,14 @@ def test_mlp_outputs_stay_in_bounds(inputs, hidden, activation, radius, seed):
 def test_cnn_outputs_stay_in_bounds(activation, radius, seed):
     key = jax.random.PRNGKey(seed)
     net = _cnn(key, activation)
-    center = jax.random.uniform(jax.random.fold_in(key, 1), (net.input_size,))
+    center = draws.uniform(jax.random.fold_in(key, 1), (net.input_size,))
     _check(net, center, 0.2 * radius, seed)
 
 
 def _dense(key, fan_in, fan_out):
     weight_key, bias_key = jax.random.split(key)
-    return Dense(jax.random.normal(weight_key, (fan_out, fan_in)) * 1.5 / np.sqrt(fan_in),
-                 0.5 * jax.random.normal(bias_key, (fan_out,)))
+    return Dense(draws.normal(weight_key, (fan_out, fan_in)) * 1.5 / np.sqrt(fan_in),
+                 0.5 * draws.normal(bias_key, (fan_out,)))
 
 
 # Layer orders that take other paths through CROWN: offsets of non-Dense layers before an
@@ -135,7 +136,7 @@ def test_other_layer_orders_stay_in_bounds(order):
     keys = jax.random.split(jax.random.PRNGKey(7), 3)
     net = Network(LAYER_ORDERS[order](keys), (3,))
     for seed, radius in enumerate([0.01, 0.3, 1.5]):
-        _check(net, jax.random.normal(jax.random.fold_in(keys[0], seed), (3,)), radius * jnp.ones(3), seed)
+        _check(net, draws.normal(jax.random.fold_in(keys[0], seed), (3,)), radius * jnp.ones(3), seed)
 
 
 def test_network_without_activations_gets_the_exact_range():
@@ -152,7 +153,7 @@ def test_network_without_activations_gets_the_exact_range():
 @pytest.mark.parametrize("layer", [ReLU(), LeakyReLU(0.2), Sigmoid(), Tanh(), Softplus(), Elu(0.7), Elu(1.0)], ids=repr)
 def test_relaxations_enclose_the_activation(layer):
     key = jax.random.PRNGKey(0)
-    ends = 6.0 * jax.random.normal(key, (2, 2000))
+    ends = 6.0 * draws.normal(key, (2, 2000))
     ends = ends.at[:, :10].set(jnp.array([[-1e-7, 0.0, 2.0, -3.0, 1.0, -1.0, 0.0, -5.0, 4.0, -2e-6],
                                            [1e-7, 0.0, 2.0 + 1e-6, -3.0, 1.0 + 1e-3, 1.0, 5.0, -4.99, 8.0, 2e-6]]))
     lower, upper = jnp.minimum(ends[0], ends[1]), jnp.maximum(ends[0], ends[1])
