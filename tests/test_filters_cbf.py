@@ -117,9 +117,10 @@ def test_rcbf_passes_a_safe_nominal_and_projects_an_unsafe_one():
 
 def test_rcbfqp_picks_the_smallest_gains_without_error_and_larger_ones_with_it():
     rcbfqp = RCBFQPFilter(SYSTEM, 1.0, gamma_values=tuple(np.linspace(1e-3, 1.0, 12)), num_samples=11)
-    g1, g2, cost = rcbfqp.adapted_gains(jnp.array([-0.8]), jnp.array([0.0]), jnp.float32(-1.0))
+    adapted_gains = jax.jit(rcbfqp.adapted_gains)  # one program, where eagerly it compiles each operation
+    g1, g2, cost = adapted_gains(jnp.array([-0.8]), jnp.array([0.0]), jnp.float32(-1.0))
     np.testing.assert_allclose([g1, g2, cost], [1e-3, 1e-3, 0.0], atol=1e-6)
-    g1, g2, cost = rcbfqp.adapted_gains(jnp.array([-0.8]), jnp.array([0.3]), jnp.float32(-1.0))
+    g1, g2, cost = adapted_gains(jnp.array([-0.8]), jnp.array([0.3]), jnp.float32(-1.0))
     assert float(g1) > 1e-3 and float(g1) in np.float32(rcbfqp.gamma_values)
 
 

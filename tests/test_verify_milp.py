@@ -74,8 +74,8 @@ def _assert_holds(box: Box, outputs):
 def _check_against_attained_and_relaxations(net, box, seed, **milp_options):
     exact = milp_bounds(net, box, **milp_options)
     _assert_holds(exact, _attained_outputs(net, box, seed))
-    _assert_inside(exact, crown_bounds(net, box))
-    _assert_inside(exact, ibp_bounds(net, box))
+    _assert_inside(exact, jax.jit(crown_bounds)(net, box))  # one program per structure, not op by op
+    _assert_inside(exact, jax.jit(ibp_bounds)(net, box))
     return exact
 
 
