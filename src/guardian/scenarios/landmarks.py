@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian import cache
+from guardian import cache, draws
 from guardian.bounds import PointBounder
 from guardian.filters import GuardianFilter, HJFilter, SafetyFilter
 from guardian.guarantee import loop_premises, statement, value_certified
@@ -209,13 +209,13 @@ def draw_initial_states(config: LandmarksConfig, value_fns) -> tuple[np.ndarray,
     in_omega = jax.jit(jax.vmap(lambda x: jnp.all(axis_values(value_fns, x) >= 0)))
     x0 = starts.copy()
     accepted = np.zeros(len(starts), bool)
-    draws = np.zeros(len(starts), int)
+    tries = np.zeros(len(starts), int)
     for draw in range(MAX_REDRAWS + 1):
         offsets = config.initial_offset * np.asarray(
-            jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(config.seed), draw), (len(starts), 2)))
+            draws.normal(jax.random.fold_in(jax.random.PRNGKey(config.seed), draw), (len(starts), 2)))
         pending = ~accepted
         x0[pending, :2] = starts[pending, :2] + offsets[pending]
-        draws[pending] += 1
+        tries[pending] += 1
         accepted |= np.asarray(in_omega(jnp.asarray(x0, jnp.float32)))
         if accepted.all():
             break
@@ -224,7 +224,7 @@ def draw_initial_states(config: LandmarksConfig, value_fns) -> tuple[np.ndarray,
         "start": start, "position_offset_std_m": config.initial_offset,
         "redrawn_until": "V_x >= 0 and V_y >= 0 (Ω* of both axes)" if len(value_fns) == 2 else "V >= 0 (the joint Ω*)",
         "max_redraws_per_trajectory": MAX_REDRAWS,
-        "redraws": int(np.sum(draws - 1)), "outside_omega_star": int(np.sum(~accepted)),
+        "redraws": int(np.sum(tries - 1)), "outside_omega_star": int(np.sum(~accepted)),
         "offset_norm_max_m": float(np.max(np.linalg.norm(x0[:, :2] - starts[:, :2], axis=1)))}
 
 

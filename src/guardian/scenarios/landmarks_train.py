@@ -34,8 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from guardian import cache, nn
-from guardian import draws
+from guardian import cache, draws, nn
 from guardian.range_sensor import HISTORY_LENGTH, LAYOUTS, history_observation, landmarks
 from guardian.systems.double_integrator import double_integrator
 

@@ -18,8 +18,7 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
-from guardian import draws
-from guardian import nn
+from guardian import draws, nn
 from guardian.attacks import PGD
 from guardian.sets import Box
 from guardian.systems.taxi import rudder_to_control
