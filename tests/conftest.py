@@ -1,4 +1,4 @@
-"""Shared test fixtures: a per-run artefact cache, the path to ../shared, a local Ray instance."""
+"""Shared test fixtures: a per-run artefact cache, the path to ../shared, the scalar system's V, a local Ray instance."""
 
 import os
 from pathlib import Path
@@ -51,6 +51,16 @@ def shared_dir():
     if not SHARED.is_dir():
         pytest.skip("../shared is not present")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def scalar_value_fn():
+    """V of the paper's scalar system on 301 nodes over [-1.5, 1.5] (the default SolverConfig), solved once per
+    worker for the scalar filter tests; not at import, so a worker solves it only when it runs one of them."""
+    from guardian.reach import Grid, SolverConfig, solve_discrete
+    from guardian.systems import scalar_system
+
+    return solve_discrete(scalar_system(), Grid((-1.5,), (1.5,), (301,)), SolverConfig())[0]
 
 
 @pytest.fixture(scope="session")

@@ -9,14 +9,13 @@ from guardian.reach.assumptions import assumption_maps
 from guardian.sets import Box
 from guardian.systems.scalar import scalar_system
 
-SYSTEM = scalar_system()
-VALUE_FN, _ = solve_discrete(SYSTEM, Grid((-1.2,), (1.2,), (241,)), SolverConfig(num_controls=11))
-MAPS = assumption_maps(SYSTEM, VALUE_FN)
-
 
 def test_decision_carries_assumption_2_at_interventions_only():
-    checked = jax.jit(GuardianFilter(SYSTEM, VALUE_FN, assumptions=MAPS).step)
-    unchecked = jax.jit(GuardianFilter(SYSTEM, VALUE_FN).step)
+    system = scalar_system()
+    value_fn, _ = solve_discrete(system, Grid((-1.2,), (1.2,), (241,)), SolverConfig(num_controls=11))
+    maps = assumption_maps(system, value_fn)
+    checked = jax.jit(GuardianFilter(system, value_fn, assumptions=maps).step)
+    unchecked = jax.jit(GuardianFilter(system, value_fn).step)
     cases = {  # X̄, u_nominal -> expected status
         (-0.2, 0.2, 0.0): ASSUMPTION_NOT_CHECKED,  # Φ >= 0: no intervention
         (-0.99, -0.5, -1.0): ASSUMPTION_HELD,  # near one edge: one safe direction
@@ -28,5 +27,5 @@ def test_decision_carries_assumption_2_at_interventions_only():
         assert bool(decision.intervened) == (expected != ASSUMPTION_NOT_CHECKED)
         assert int(decision.assumption_2) == expected
         if bool(decision.intervened):  # the same check as the offline maps
-            assert int(decision.assumption_2) == (ASSUMPTION_HELD if MAPS.assumption_2(box) else ASSUMPTION_FAILED)
+            assert int(decision.assumption_2) == (ASSUMPTION_HELD if maps.assumption_2(box) else ASSUMPTION_FAILED)
         assert int(unchecked(box, jnp.float32(u)).assumption_2) == ASSUMPTION_NOT_CHECKED

@@ -161,21 +161,24 @@ def _one_input_as_vector(system: LinearSystem) -> LinearSystem:
                         safe_box=system.safe_box)
 
 
-SCALAR = scalar_system()
-SCALAR_VALUE_FN, _ = solve_discrete(SCALAR, Grid((-1.5,), (1.5,), (301,)), SolverConfig())
-SCALAR_STEP, VECTOR_STEP = (jax.jit(GuardianFilter(system, SCALAR_VALUE_FN).step)
-                            for system in (SCALAR, _one_input_as_vector(SCALAR)))
+@pytest.fixture(scope="module")
+def one_input_steps(scalar_value_fn):
+    """Returns the jitted filter steps of the scalar system and of its (1,)-shaped form, on one V."""
+    scalar = scalar_system()
+    return tuple(jax.jit(GuardianFilter(system, scalar_value_fn).step)
+                 for system in (scalar, _one_input_as_vector(scalar)))
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.floats(-1.6, 1.6), st.floats(0.0, 0.4), st.floats(-2.0, 2.0))
-def test_one_input_gives_the_same_decision_as_a_scalar_or_a_length_one_vector(center, radius, u):
+def test_one_input_gives_the_same_decision_as_a_scalar_or_a_length_one_vector(one_input_steps, center, radius, u):
     """m = 1 is one code path: a scalar system and control, and their (1,)-shaped forms, decide alike."""
+    scalar_step, vector_step = one_input_steps
     state_set = Box(jnp.array([center - radius], jnp.float32), jnp.array([center + radius], jnp.float32))
-    reference = SCALAR_STEP(state_set, jnp.float32(u))
+    reference = scalar_step(state_set, jnp.float32(u))
     assert reference.applied_control.shape == ()
-    for step, control in ((VECTOR_STEP, jnp.float32(u)), (SCALAR_STEP, jnp.array([u], jnp.float32)),
-                          (VECTOR_STEP, jnp.array([u], jnp.float32))):
+    for step, control in ((vector_step, jnp.float32(u)), (scalar_step, jnp.array([u], jnp.float32)),
+                          (vector_step, jnp.array([u], jnp.float32))):
         decision = step(state_set, control)
         assert decision.applied_control.shape == jnp.shape(control)
         for field in ("applied_control", "phi_nominal", "phi_applied", "intervened", "fault"):

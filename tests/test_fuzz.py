@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from guardian.bounds import MonotoneBounder, check_observation
 from guardian.filters import GuardianFilter
 from guardian.nn import Dense, Network, ReLU
-from guardian.reach import Grid, SolverConfig, ValueFunction, solve_discrete
+from guardian.reach import Grid, ValueFunction
 from guardian.reach.value_function import range_min_table
 from guardian.runtime import Guardian
 from guardian.scenarios.scalar import observe, perfect_estimator
@@ -25,9 +25,6 @@ from guardian.systems import scalar_system
 from guardian.verify import CrownBounder
 
 SYSTEM = scalar_system()
-VALUE_FN, _ = solve_discrete(SYSTEM, Grid((-1.5,), (1.5,), (151,)), SolverConfig())
-FILTER = GuardianFilter(SYSTEM, VALUE_FN)
-STEP = jax.jit(FILTER.step)
 FUZZ = settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FUZZ_COMPILING = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -41,9 +38,22 @@ def raw_box(lower, upper):
     return Box.tree_unflatten(None, (jnp.asarray(lower, jnp.float32), jnp.asarray(upper, jnp.float32)))
 
 
-def assert_safe_decision(decision, state_set=None):
+@pytest.fixture(scope="module")
+def filter_step(scalar_value_fn):
+    """Returns the jitted GuardianFilter step on the scalar system's V."""
+    return jax.jit(GuardianFilter(SYSTEM, scalar_value_fn).step)
+
+
+@pytest.fixture(scope="module")
+def runtime(scalar_value_fn):
+    """Returns the runtime Guardian of the scalar system around the perfect estimator, ε = 0.1."""
+    return Guardian(GuardianFilter(SYSTEM, scalar_value_fn), MonotoneBounder(perfect_estimator), eps=0.1,
+                    observation_dim=1)
+
+
+def assert_safe_decision(decision, value_fn, state_set=None):
     """Asserts the filter's contract: a finite control in U, and u_nominal passed only when
-    Φ(X̄, u_nominal) >= 0 was computed, with no fault, and (for a valid X̄ on the grid) soundly."""
+    Φ(X̄, u_nominal) >= 0 was computed, with no fault, and (for a valid X̄ on V's grid) soundly."""
     applied = float(decision.applied_control)
     assert np.isfinite(applied) and SYSTEM.control_lower <= applied <= SYSTEM.control_upper
     if not bool(decision.intervened):
@@ -52,7 +62,7 @@ def assert_safe_decision(decision, state_set=None):
             states = np.linspace(np.asarray(state_set.lower), np.asarray(state_set.upper), 9)
             for d in (SYSTEM.disturbance.lower, SYSTEM.disturbance.upper):
                 successors = jax.vmap(lambda s: SYSTEM.step(s, decision.applied_control, d))(jnp.asarray(states))
-                values = np.asarray(jax.vmap(VALUE_FN.interpolate)(successors))
+                values = np.asarray(jax.vmap(value_fn.interpolate)(successors))
                 assert np.all(values >= float(decision.phi_nominal) - 1e-5)
 
 
@@ -156,14 +166,15 @@ def test_bad_grids_and_values_are_refused():
 
 
 @pytest.fixture(scope="module")
-def saved_value_fn(tmp_path_factory):
+def saved_value_fn(scalar_value_fn, tmp_path_factory):
     path = tmp_path_factory.mktemp("vf") / "v.npz"
-    return VALUE_FN.save(path), path.read_bytes()
+    return scalar_value_fn.save(path), path.read_bytes()
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.data())
-def test_corrupted_value_function_files_are_refused_or_identical(saved_value_fn, tmp_path_factory, data):
+def test_corrupted_value_function_files_are_refused_or_identical(scalar_value_fn, saved_value_fn, tmp_path_factory,
+                                                                 data):
     path, original = saved_value_fn
     blob = bytearray(original)
     kind = data.draw(st.sampled_from(["flip", "truncate", "garbage"]))
@@ -177,15 +188,16 @@ def test_corrupted_value_function_files_are_refused_or_identical(saved_value_fn,
     target = tmp_path_factory.mktemp("bad") / "v.npz"
     target.write_bytes(bytes(blob))
     try:
-        loaded = ValueFunction.load(target, expected_config=VALUE_FN.config)
+        loaded = ValueFunction.load(target, expected_config=scalar_value_fn.config)
     except ValueError as error:
         assert str(target) in str(error)
         return
-    assert loaded.grid == VALUE_FN.grid and np.array_equal(np.asarray(loaded.values), np.asarray(VALUE_FN.values))
+    assert loaded.grid == scalar_value_fn.grid
+    assert np.array_equal(np.asarray(loaded.values), np.asarray(scalar_value_fn.values))
 
 
-def test_value_function_files_from_another_version_or_config_are_refused(tmp_path):
-    with np.load(VALUE_FN.save(tmp_path / "v.npz")) as data:
+def test_value_function_files_from_another_version_or_config_are_refused(scalar_value_fn, tmp_path):
+    with np.load(scalar_value_fn.save(tmp_path / "v.npz")) as data:
         header, values = json.loads(str(data["header"])), np.asarray(data["values"])
     for change, message in [({"format_version": 99}, "version"), ({"format": "other"}, "not a value-function"),
                             ({"config": {"system": "taxi"}}, "hash")]:
@@ -205,11 +217,11 @@ def test_value_function_files_from_another_version_or_config_are_refused(tmp_pat
 @example(-1e30, 2e30, 0.0)  # huge box
 @example(math.nan, 0.1, 0.0)
 @example(0.2, -0.1, math.nan)  # crossed bounds, NaN nominal
-def test_filter_step_never_passes_an_unchecked_nominal(lower, width, u_nominal):
+def test_filter_step_never_passes_an_unchecked_nominal(scalar_value_fn, filter_step, lower, width, u_nominal):
     state_set = raw_box([lower], [lower + width])
-    decision = STEP(state_set, jnp.float32(u_nominal))
-    valid = bool(state_set.is_valid() & VALUE_FN.grid.box.contains_box(state_set))
-    assert_safe_decision(decision, state_set if valid else None)
+    decision = filter_step(state_set, jnp.float32(u_nominal))
+    valid = bool(state_set.is_valid() & scalar_value_fn.grid.box.contains_box(state_set))
+    assert_safe_decision(decision, scalar_value_fn, state_set if valid else None)
     if not valid:
         assert bool(decision.intervened) and int(decision.fault) != 0
 
@@ -219,11 +231,12 @@ CORRUPTED_STEP = jax.jit(lambda value_fn, state_set, u: GuardianFilter(SYSTEM, v
 
 @FUZZ
 @given(st.integers(0, 2**31 - 1), st.floats(0.0, 0.9), st.floats(-1.4, 1.3), st.floats(0, 0.2), st.floats(-1, 1))
-def test_nan_in_the_value_function_never_passes_the_nominal_where_it_is_read(seed, fraction, lower, width, u):
-    values = np.array(VALUE_FN.values)
+def test_nan_in_the_value_function_never_passes_the_nominal_where_it_is_read(scalar_value_fn, seed, fraction, lower,
+                                                                            width, u):
+    values = np.array(scalar_value_fn.values)
     values[np.random.default_rng(seed).uniform(size=values.shape) < fraction] = np.nan
     # a value function corrupted in memory (construction refuses NaN): built without validation
-    corrupted = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(VALUE_FN),
+    corrupted = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(scalar_value_fn),
                                              [jnp.asarray(values), jnp.asarray(range_min_table(values))])
     state_set = raw_box([lower], [lower + width])
     decision = CORRUPTED_STEP(corrupted, state_set, jnp.float32(u))
@@ -231,33 +244,31 @@ def test_nan_in_the_value_function_never_passes_the_nominal_where_it_is_read(see
     assert np.isfinite(applied) and SYSTEM.control_lower <= applied <= SYSTEM.control_upper
     if not bool(decision.intervened):  # Φ >= 0 was read from nodes that are all numbers
         successor = SYSTEM.enclose(state_set, decision.applied_control)
-        coords = VALUE_FN.grid.coordinates(0)
-        touched = (coords >= float(successor.lower[0]) - VALUE_FN.grid.spacing[0]) & \
-                  (coords <= float(successor.upper[0]) + VALUE_FN.grid.spacing[0])
+        coords = scalar_value_fn.grid.coordinates(0)
+        touched = (coords >= float(successor.lower[0]) - scalar_value_fn.grid.spacing[0]) & \
+                  (coords <= float(successor.upper[0]) + scalar_value_fn.grid.spacing[0])
         assert not np.isnan(values[touched]).any()
         assert float(decision.phi_nominal) >= 0
 
 
-def test_filter_step_refuses_wrong_shapes_clearly():
+def test_filter_step_refuses_wrong_shapes_clearly(scalar_value_fn):
+    safety_filter = GuardianFilter(SYSTEM, scalar_value_fn)
     with pytest.raises(ValueError, match="state_set must have"):  # fuzz finding: was a TypeError
-        FILTER.step(Box(jnp.zeros(2), jnp.ones(2)), 0.0)
+        safety_filter.step(Box(jnp.zeros(2), jnp.ones(2)), 0.0)
     with pytest.raises(ValueError, match="u_nominal"):
-        FILTER.step(Box.point(0.0), jnp.zeros(2))
+        safety_filter.step(Box.point(0.0), jnp.zeros(2))
 
 
 # ----- the runtime Guardian -------------------------------------------------------------------
-RUNTIME = Guardian(FILTER, MonotoneBounder(perfect_estimator), eps=0.1, observation_dim=1)
-
-
 @FUZZ
 @given(st.lists(wild, min_size=0, max_size=3), wild)
 @example([], 0.0)
 @example([1e30], 1.0)
 @example([-1e30], 1.0)
 @example([math.inf], 0.0)
-def test_runtime_step_never_crashes_nor_passes_unchecked(observation, u_nominal):
-    decision = RUNTIME.step(np.array(observation), u_nominal)
-    assert_safe_decision(decision)
+def test_runtime_step_never_crashes_nor_passes_unchecked(scalar_value_fn, runtime, observation, u_nominal):
+    decision = runtime.step(np.array(observation), u_nominal)
+    assert_safe_decision(decision, scalar_value_fn)
     bad = len(observation) != 1 or not np.isfinite(observation).all()
     if bad:
         assert bool(decision.intervened) and int(decision.fault) & 64
@@ -267,14 +278,14 @@ def test_runtime_step_never_crashes_nor_passes_unchecked(observation, u_nominal)
 @given(st.floats(-1.2, 0.99), st.floats(-0.1, 0.1), st.floats(-1, 1))
 @example(-0.9, 0.1, -1.0)
 @example(0.9, -0.1, 1.0)
-def test_runtime_passes_the_nominal_only_when_safe_for_the_true_state(x, bias, u_nominal):
+def test_runtime_passes_the_nominal_only_when_safe_for_the_true_state(scalar_value_fn, runtime, x, bias, u_nominal):
     y = np.asarray(observe(jnp.array([x]))) + bias  # |bias| <= ε = 0.1
-    decision = RUNTIME.step(y, u_nominal)
-    assert_safe_decision(decision)
+    decision = runtime.step(y, u_nominal)
+    assert_safe_decision(decision, scalar_value_fn)
     if not bool(decision.intervened):  # X̄ holds x, so Φ >= 0 bounds V at the true successors
         for d in (-0.01, 0.01):
             successor = SYSTEM.step(jnp.array([x]), decision.applied_control, jnp.array([d]))
-            assert float(VALUE_FN.interpolate(successor)) >= -1e-6
+            assert float(scalar_value_fn.interpolate(successor)) >= -1e-6
 
 
 # ----- state bounders -------------------------------------------------------------------------

@@ -5,7 +5,7 @@ import pytest
 
 from guardian.bounds import MonotoneBounder
 from guardian.filters import GuardianFilter, fault_names
-from guardian.reach import Grid, SolverConfig, ValueFunction, solve_discrete
+from guardian.reach import Grid, ValueFunction
 from guardian.reach.assumptions import MIXED, assumption_maps
 from guardian.runtime import Guardian
 from guardian.scenarios.scalar import observe, perfect_estimator
@@ -13,15 +13,14 @@ from guardian.sets import Box
 from guardian.systems import scalar_system
 
 SYSTEM = scalar_system()
-VALUE_FN, _ = solve_discrete(SYSTEM, Grid((-1.5,), (1.5,), (301,)), SolverConfig())
 
 
-def make_guardian(bounder=MonotoneBounder(perfect_estimator)):
-    return Guardian(GuardianFilter(SYSTEM, VALUE_FN), bounder, eps=0.1, observation_dim=1)
+def make_guardian(value_fn, bounder=MonotoneBounder(perfect_estimator)):
+    return Guardian(GuardianFilter(SYSTEM, value_fn), bounder, eps=0.1, observation_dim=1)
 
 
-def test_step_filters_like_the_filter_on_the_bounder_set():
-    guardian = make_guardian()
+def test_step_filters_like_the_filter_on_the_bounder_set(scalar_value_fn):
+    guardian = make_guardian(scalar_value_fn)
     y = np.asarray(observe(jnp.array([-0.97])))
     decision = guardian.step(y, -1.0)
     assert bool(decision.intervened) and float(decision.applied_control) > 0
@@ -31,13 +30,13 @@ def test_step_filters_like_the_filter_on_the_bounder_set():
 
 
 @pytest.mark.parametrize("observation", [[np.nan], [np.inf], [0.1, 0.2], [[0.1]]])
-def test_bad_observations_give_the_fallback_not_a_crash(observation):
-    decision = make_guardian().step(np.array(observation), 0.5)
+def test_bad_observations_give_the_fallback_not_a_crash(scalar_value_fn, observation):
+    decision = make_guardian(scalar_value_fn).step(np.array(observation), 0.5)
     assert "invalid_observation" in fault_names(int(decision.fault))
     assert bool(decision.intervened) and np.isfinite(float(decision.applied_control))
 
 
-def test_a_failing_bounder_gives_the_fallback():
+def test_a_failing_bounder_gives_the_fallback(scalar_value_fn):
     class Broken:
         def estimate(self, y):
             raise RuntimeError("estimator crashed")
@@ -45,22 +44,22 @@ def test_a_failing_bounder_gives_the_fallback():
         def bounds(self, y, eps):
             raise RuntimeError("verifier crashed")
 
-    decision = make_guardian(Broken()).step(np.array([0.1]), 0.5)
+    decision = make_guardian(scalar_value_fn, Broken()).step(np.array([0.1]), 0.5)
     assert "bounder_error" in fault_names(int(decision.fault)) and bool(decision.intervened)
 
 
-def test_bad_configuration_is_refused_with_a_clear_error():
+def test_bad_configuration_is_refused_with_a_clear_error(scalar_value_fn):
     with pytest.raises(ValueError, match="eps"):
-        Guardian(GuardianFilter(SYSTEM, VALUE_FN), MonotoneBounder(perfect_estimator), -0.1, 1)
+        Guardian(GuardianFilter(SYSTEM, scalar_value_fn), MonotoneBounder(perfect_estimator), -0.1, 1)
     with pytest.raises(ValueError, match="eps"):
-        Guardian(GuardianFilter(SYSTEM, VALUE_FN), MonotoneBounder(perfect_estimator), [0.1, 0.1], 1)
+        Guardian(GuardianFilter(SYSTEM, scalar_value_fn), MonotoneBounder(perfect_estimator), [0.1, 0.1], 1)
 
 
-def test_assumptions_match_the_papers_analysis_of_the_scalar_system():
-    maps = assumption_maps(SYSTEM, VALUE_FN)
+def test_assumptions_match_the_papers_analysis_of_the_scalar_system(scalar_value_fn):
+    maps = assumption_maps(SYSTEM, scalar_value_fn)
     summary = maps.summary()
     assert summary["assumption_1_holds_at_boundary"]
-    x = VALUE_FN.grid.coordinates(0)
+    x = scalar_value_fn.grid.coordinates(0)
     mixed = x[np.asarray(maps.direction)[:, 0] == MIXED]  # one input: direction (nodes, 1)
     # the paper: N(∂Ω*) = (-inf, -0.02] ∪ [0.02, inf); only the kink of V at 0 is excluded
     assert mixed.size > 0 and np.all(np.abs(mixed) <= 0.02)

@@ -9,15 +9,12 @@ from hypothesis import given, settings, strategies as st
 from guardian.attacks import PGD, ConstantBias, UniformNoise
 from guardian.bounds import MonotoneBounder
 from guardian.filters import GuardianFilter
-from guardian.reach import Grid, SolverConfig, solve_discrete
 from guardian.scenarios.scalar import observe, perfect_estimator
 from guardian.sim import ClosedLoop
 from guardian.systems import scalar_system
 
 SYSTEM = scalar_system()
 STEPS = 250
-VALUE_FN, _ = solve_discrete(SYSTEM, Grid((-1.5,), (1.5,), (301,)), SolverConfig())
-GUARDIAN = GuardianFilter(SYSTEM, VALUE_FN)
 
 
 def attack(kind, eps):
@@ -34,12 +31,12 @@ def attack(kind, eps):
 _ROLLOUTS = {}
 
 
-def rollout(kind, eps):
+def rollout(value_fn, kind, eps):
     """Returns a jitted batch rollout with an outward-pushing nominal control (worst case)."""
     if (kind, eps) not in _ROLLOUTS:
         loop = ClosedLoop(
             observe=observe, attack=attack(kind, eps), bounder=MonotoneBounder(perfect_estimator),
-            nominal=lambda x_hat, t: jnp.where(x_hat[0] >= 0, 1.0, -1.0), filter=GUARDIAN,
+            nominal=lambda x_hat, t: jnp.where(x_hat[0] >= 0, 1.0, -1.0), filter=GuardianFilter(SYSTEM, value_fn),
             dynamics=SYSTEM.step, disturbance=SYSTEM.sample_disturbance, eps=eps,
             sampling_time=SYSTEM.sampling_time)
         _ROLLOUTS[kind, eps] = jax.jit(lambda x0s, keys: loop.batch_rollout(x0s, keys, STEPS))
@@ -52,10 +49,10 @@ def rollout(kind, eps):
 @settings(max_examples=8, deadline=None)
 @given(x0=st.lists(st.floats(-1.0, 0.999), min_size=8, max_size=8),
        seed=st.integers(0, 2**31 - 1), eps=st.sampled_from([0.05, 0.2]))
-def test_true_state_stays_in_the_safe_set(kind, x0, seed, eps):
+def test_true_state_stays_in_the_safe_set(scalar_value_fn, kind, x0, seed, eps):
     x0s = jnp.asarray(np.array(x0)[:, None], jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(x0))
-    trajectory = rollout(kind, eps)(x0s, keys)
+    trajectory = rollout(scalar_value_fn, kind, eps)(x0s, keys)
     states = np.asarray(trajectory.states)
     assert np.all(np.abs(states) <= 1.0), f"left Ω*: min {states.min()}, max {states.max()}"
     # the nominal control pushes outward at full force: any rollout that came near the boundary
