@@ -152,10 +152,11 @@ def test_cells_over_one_dimension_are_the_bands():
     cells = _cells(errors, y_edges=(-np.inf, np.inf), h_edges=bands.edges[0])
     assert bands.dimensions == (1,) and bands.shape == (4,) and cells.shape == (1, 4)
     rng = np.random.default_rng(4)
+    jitted = jax.jit(cells.state_set)
     for _ in range(50):
         lower = rng.uniform([-12, -40], [12, 40]).astype(np.float32)
         upper = lower + rng.uniform(0, [3, 10]).astype(np.float32)
-        a, b = bands.state_set(lower, upper), jax.jit(cells.state_set)(lower, upper)
+        a, b = bands.state_set(lower, upper), jitted(lower, upper)
         assert np.allclose(a.lower, b.lower) and np.allclose(a.upper, b.upper)
     restored = ErrorBands.from_dict(cells.as_dict())
     assert restored.edges == cells.edges and restored.dimensions == (0, 1)

@@ -42,10 +42,10 @@ def test_intervenes_near_the_boundary_and_pushes_inward(guardian):
 
 
 def test_phi_is_sound_against_sampled_successors(guardian):
-    key = jax.random.PRNGKey(0)
+    key, phi_of = jax.random.PRNGKey(0), jax.jit(guardian.phi)
     for lo, hi, u in [(-0.99, -0.5, -0.3), (0.1, 0.95, 1.0), (-0.2, 0.3, 0.0)]:
         state_set = box(lo, hi)
-        phi = float(jax.jit(guardian.phi)(state_set, jnp.float32(u)))
+        phi = float(phi_of(state_set, jnp.float32(u)))
         xs = state_set.sample(key, 200)
         ds = SYSTEM.sample_disturbance(key, (200,))
         successors = jax.vmap(lambda x, d: SYSTEM.step(x, u, d))(xs, ds)

@@ -139,8 +139,8 @@ def test_safe_hull_holds_every_state_of_the_box_in_omega(grid_box, seed, offset)
     assert np.all(np.asarray(hull.lower) >= lower - tiny) and np.all(np.asarray(hull.upper) <= upper + tiny)
     points = np.concatenate([np.asarray(box.sample(jax.random.PRNGKey(seed), 2000)),
                              np.asarray(box.lower)[None], np.asarray(box.upper)[None]])
-    safe = points[np.asarray(jax.vmap(vf.interpolate)(jnp.asarray(points))) >= 0]
-    assert np.all(np.asarray(jax.vmap(hull.contains)(jnp.asarray(safe))))
+    safe = np.asarray(jax.vmap(vf.interpolate)(jnp.asarray(points))) >= 0
+    assert np.all(np.asarray(jax.vmap(hull.contains)(jnp.asarray(points)))[safe])  # all points: one shape per grid
 
 
 def test_safe_hull_drops_the_unsafe_part_and_keeps_a_box_without_safe_cells():

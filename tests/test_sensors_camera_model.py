@@ -149,8 +149,9 @@ def test_an_observation_no_cell_explains_or_nan_is_a_fault():
     bounder = CellBounder(table, estimator, block=2, max_blocks=4)
     impossible = jnp.full((PIXELS,), 5.0)  # outside every cell's pixel range
     nan = jnp.full((PIXELS,), jnp.nan)
+    bounds = jax.jit(bounder.bounds)
     for y in (impossible, nan):
-        box = jax.jit(bounder.bounds)(y, 0.01)
+        box = bounds(y, 0.01)
         assert np.isnan(np.asarray(box.lower)).all() and np.isnan(np.asarray(box.upper)).all()
     from guardian.reach import Grid
     from guardian.reach.value_function import ValueFunction
