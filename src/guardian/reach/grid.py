@@ -60,7 +60,7 @@ class Grid:
     def nodes(self) -> jnp.ndarray:
         """Returns every node, shape shape + (ndim,)."""
         axes = [self.coordinates(i) for i in range(self.ndim)]
-        return jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
+        return jnp.asarray(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1))  # float32, on the host: no program
 
     def as_dict(self) -> dict:
         """Returns a JSON-serializable description."""

@@ -17,6 +17,7 @@ is below max c - kδ.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import jax
@@ -73,14 +74,32 @@ def fitting_window(grid: Grid, values: jax.Array, boxes: Box) -> int:
     """Returns the smallest window (cells per dimension) that every box (leaves (..., n)) fits in
     `ValueFunction.min_over_small_box`, so that its minimum is exact: the widest box's extent in
     cells, raised until the method itself reports that every box fits (float rounding at nodes)."""
-    cells_spanned = np.ceil(np.max(np.asarray(boxes.width).reshape(-1, grid.ndim), axis=0) / grid.spacing)
+    width = np.asarray(boxes.upper) - np.asarray(boxes.lower)  # float32, as Box.width
+    cells_spanned = np.ceil(np.max(width.reshape(-1, grid.ndim), axis=0) / grid.spacing)
     window = int(max(1, cells_spanned.max()))
-    flat = Box.tree_unflatten(None, tuple(a.reshape(-1, grid.ndim) for a in (boxes.lower, boxes.upper)))
-    fits = jax.jit(lambda v, b, w: jax.vmap(lambda x: ValueFunction(grid, v).min_over_small_box(x, w)[1])(b),
-                   static_argnums=2)
-    while not bool(jnp.all(fits(values, flat, window))):
+
+    @functools.partial(jax.jit, static_argnums=2)
+    def fits(values, boxes, window):
+        flat = Box.tree_unflatten(None, tuple(a.reshape(-1, grid.ndim) for a in (boxes.lower, boxes.upper)))
+        return jnp.all(jax.vmap(lambda b: ValueFunction(grid, values).min_over_small_box(b, window)[1])(flat))
+
+    while not bool(fits(values, boxes, window)):
         window += 1
     return window
+
+
+def node_successors(system: ControlAffineSystem, grid: Grid, controls: jax.Array,
+                    margin: np.ndarray) -> tuple[jax.Array, Box]:
+    """Returns c at the grid's nodes (shape grid.shape) and their successor boxes f({x}, u, D) inflated by
+    `margin` for every control (leaves (N, C, n), N nodes in C order), computed by one compiled program."""
+    @jax.jit
+    def program(nodes, controls, margin):
+        nodes = nodes.reshape(-1, grid.ndim)
+        boxes = successor_boxes(system, Box.tree_unflatten(None, (nodes, nodes)), controls)
+        constraint = jax.vmap(system.constraint)(nodes).reshape(grid.shape)
+        return constraint, Box.tree_unflatten(None, (boxes.lower - margin, boxes.upper + margin))
+
+    return program(grid.nodes(), controls, margin)
 
 
 def solve_discrete(
@@ -101,13 +120,9 @@ def solve_discrete(
     if margin.shape not in ((), (grid.ndim,)) or (margin < 0).any() or not np.isfinite(margin).all():
         raise ValueError(f"successor_margin must be finite, >= 0 and a scalar or one per dimension ({grid.ndim}), "
                          f"got {config.successor_margin}")
-    nodes = grid.nodes().reshape(-1, grid.ndim).astype(jnp.float32)
     controls = control_lattice(system, config.num_controls)
-    constraint = jax.vmap(system.constraint)(nodes)
-    off_grid = jnp.min(constraint)
-    boxes = successor_boxes(system, Box.tree_unflatten(None, (nodes, nodes)), controls)
-    boxes = Box.tree_unflatten(None, (boxes.lower - margin, boxes.upper + margin))
-    terminal = constraint.reshape(grid.shape)
+    terminal, boxes = node_successors(system, grid, controls, margin)
+    off_grid = float(np.min(np.asarray(terminal)))
     window = fitting_window(grid, terminal, boxes)
 
     # The successor boxes and c are arguments, not closure constants: XLA would constant-fold them.
@@ -116,7 +131,7 @@ def solve_discrete(
         box_min = lambda b: vf.min_over_small_box(b, window)[0]
         successor = jax.lax.map(jax.vmap(box_min), boxes, batch_size=max(1, BACKUP_CHUNK // controls.shape[0]))
         successor = jnp.where(jnp.isneginf(successor), off_grid, successor)
-        return jnp.minimum(constraint, jnp.max(successor, axis=1)).reshape(grid.shape)
+        return jnp.minimum(constraint, jnp.max(successor, axis=1).reshape(grid.shape))
 
     @jax.jit
     def iterate(values, boxes, constraint):
@@ -131,7 +146,7 @@ def solve_discrete(
 
         return jax.lax.while_loop(cond, body, (values, jnp.inf, 0))
 
-    values, residual, iterations = iterate(terminal, boxes, constraint)
+    values, residual, iterations = iterate(terminal, boxes, terminal)
     report = SolveReport(int(iterations), float(residual), bool(residual <= config.tolerance), window)
     meta = {"solver": "discrete_dp", "solver_config": asdict(config), **(metadata or {})}
     return ValueFunction(grid, values, meta, {"solve_report": asdict(report)}), report
