@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian.compiled import compiled_function
 from guardian.nn.layers import (Activation, Clip, Conv2d, Dense, Elu, Flatten, Layer, LeakyReLU, LinearLayer,
                                 Normalization, ReLU, Reshape, Sigmoid, Softplus, Tanh)
 from guardian.nn.operators import (Add, AveragePool2d, Concat, GlobalAveragePool, MatMul, MaxPool2d, Pad, Sub,
@@ -143,8 +144,10 @@ def _apply(net: Network, x: jax.Array) -> jax.Array:
     return apply_layers(net.layers, x) if net.is_chain else apply_graph(net.layers, net.inputs, x)
 
 
+@compiled_function
 def forward(net: Network, x: jax.Array) -> jax.Array:
-    """Returns the output, shape output_shape for x of shape input_shape, (b, *output_shape) for a batch (b, *input_shape)."""
+    """Returns the output, shape output_shape for x of shape input_shape, (b, *output_shape) for a batch (b, *input_shape).
+    Called eagerly, it runs one program per network, compiled on first use (`guardian.compiled`)."""
     x = jnp.asarray(x, dtype=jnp.float32)
     if x.shape == net.input_shape:
         return _apply(net, x)
@@ -153,8 +156,9 @@ def forward(net: Network, x: jax.Array) -> jax.Array:
     raise ValueError(f"forward: input shape {x.shape} is neither {net.input_shape} nor (batch, *{net.input_shape})")
 
 
+@compiled_function
 def forward_flat(net: Network, x: jax.Array) -> jax.Array:
-    """Returns the flattened output (m,) for a flattened input (n,), or (b, m) for (b, n)."""
+    """Returns the flattened output (m,) for a flattened input (n,), or (b, m) for (b, n); compiled as `forward`."""
     x = jnp.asarray(x, dtype=jnp.float32)
     if x.shape[-1:] != (net.input_size,) or x.ndim > 2:
         raise ValueError(f"forward_flat: input must have shape ({net.input_size},) or (b, {net.input_size}), got {x.shape}")
