@@ -24,15 +24,16 @@ def test_bounds_are_crown_box_inflated_by_error():
     net, error = _net(), jnp.array([0.5, 0.1])
     y = jnp.array([0.1, -0.2, 0.3, 0.0])
     bounder = CrownBounder(net, error)
-    crown = crown_bounds(net, Box(y - 0.05, y + 0.05))
-    pad = rounding_error(net, Box(y - 0.05, y + 0.05))  # output_bounds' float32 padding
+    crown = jax.jit(crown_bounds)(net, Box(y - 0.05, y + 0.05))  # one program, not op by op
+    pad = jax.jit(rounding_error)(net, Box(y - 0.05, y + 0.05))  # output_bounds' float32 padding
     box = bounder.bounds(y, 0.05)
     np.testing.assert_allclose(box.lower, crown.lower - pad - error, rtol=1e-6)
     np.testing.assert_allclose(box.upper, crown.upper + pad + error, rtol=1e-6)
     np.testing.assert_allclose(bounder.estimate(y), gnn.forward(net, y), rtol=1e-6)
     assert bounder.state_dim == 2 and bool(box.contains(bounder.estimate(y)))
     ibp_box = CrownBounder(net, error, method="ibp").bounds(y, 0.05)
-    np.testing.assert_allclose(ibp_box.lower, ibp_bounds(net, Box(y - 0.05, y + 0.05)).lower - pad - error, rtol=1e-6)
+    ibp = jax.jit(ibp_bounds)(net, Box(y - 0.05, y + 0.05))
+    np.testing.assert_allclose(ibp_box.lower, ibp.lower - pad - error, rtol=1e-6)
 
 
 def test_jit_vmap_and_per_input_eps():

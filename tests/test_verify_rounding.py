@@ -247,7 +247,7 @@ def _small_relu_network():
 def test_milp_stopped_before_any_bound_gives_crowns_box():
     """A time limit of 0 s stops HiGHS before it proves anything: the box is CROWN's, padded as the MILP pads."""
     net, box = _small_relu_network()
-    crown = crown_bounds(net, box)
+    crown = jax.jit(crown_bounds)(net, box)  # one program, not op by op
     bounds = milp_bounds(net, box, time_limit=0.0)
     lower, upper = np.asarray(crown.lower, np.float64), np.asarray(crown.upper, np.float64)
     assert np.allclose(np.asarray(bounds.lower), lower - PAD * (1 + np.abs(lower)), rtol=0, atol=1e-6)
