@@ -74,8 +74,11 @@ def attacked_rollout(system, safety_filter, bias, nominal, num_steps):
     return jax.jit(rollout)
 
 
+_value_at = jax.jit(lambda value_fn, x: value_fn.interpolate(x))  # one program per grid, not op by op
+
+
 def in_safe_set(value_fn, x) -> bool:
-    return bool(value_fn.interpolate(jnp.asarray(x, jnp.float32)) >= 0)
+    return bool(_value_at(value_fn, jnp.asarray(x, jnp.float32)) >= 0)
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
