@@ -148,9 +148,7 @@ def _window(system: ControlAffineSystem, value_fn: ValueFunction, controls, lowe
     `fitting_window`), or None where reading that block would cost more than `min_over_box`."""
     if lower.shape[0] == 0:
         return None
-    # one program, as the scorer computes them (op by op, XLA may round a box differently)
-    boxes = jax.jit(lambda lo, hi, u: successor_boxes(system, Box.tree_unflatten(None, (lo, hi)), u))(
-        lower, upper, controls)
+    boxes = successor_boxes(system, Box.tree_unflatten(None, (jnp.asarray(lower), jnp.asarray(upper))), controls)
     window = fitting_window(value_fn.grid, value_fn.values, boxes)
     return window if window + 2 < min(value_fn.grid.shape) else None
 

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from guardian.compiled import compiled_function
 from guardian.reach.grid import Grid
 from guardian.reach.value_function import ValueFunction
 from guardian.sets import Box
@@ -62,9 +63,11 @@ def control_lattice(system: ControlAffineSystem, num: int) -> jnp.ndarray:
     return system.control_box.lattice(num)
 
 
+@compiled_function
 def successor_boxes(system: ControlAffineSystem, state_boxes: Box, controls: jax.Array) -> Box:
     """Returns the enclosures f(X, u, D) for every state box X (leaves (N, n)) and control u
-    (shape (C, m)), leaves (N, C, n)."""
+    (shape (C, m)), leaves (N, C, n); called eagerly, one program per system, compiled on first use (op by
+    op, XLA may round a bound differently from the compiled programs that use the boxes)."""
     def per_box(lower, upper):
         return jax.vmap(lambda u: system.enclose(Box.tree_unflatten(None, (lower, upper)), u))(controls)
     return jax.vmap(per_box)(state_boxes.lower, state_boxes.upper)
