@@ -1,5 +1,7 @@
 """Theorem 1 on the scalar system: the true state never leaves Ω* under GUARDIAN."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,19 +30,21 @@ def attack(kind, eps):
     return PGD(perfect_estimator, lambda t: jnp.zeros(1), eps, step_size=eps / 4, iterations=10)
 
 
-_ROLLOUTS = {}
+@pytest.fixture(scope="module")
+def rollout(scalar_value_fn):
+    """Returns (kind, eps) ↦ the jitted batch rollout of GUARDIAN on the scalar V with an outward-pushing
+    nominal control (worst case), built once per (kind, eps)."""
+    guardian = GuardianFilter(SYSTEM, scalar_value_fn)
 
-
-def rollout(value_fn, kind, eps):
-    """Returns a jitted batch rollout with an outward-pushing nominal control (worst case)."""
-    if (kind, eps) not in _ROLLOUTS:
+    @functools.cache
+    def rollout_of(kind, eps):
         loop = ClosedLoop(
             observe=observe, attack=attack(kind, eps), bounder=MonotoneBounder(perfect_estimator),
-            nominal=lambda x_hat, t: jnp.where(x_hat[0] >= 0, 1.0, -1.0), filter=GuardianFilter(SYSTEM, value_fn),
+            nominal=lambda x_hat, t: jnp.where(x_hat[0] >= 0, 1.0, -1.0), filter=guardian,
             dynamics=SYSTEM.step, disturbance=SYSTEM.sample_disturbance, eps=eps,
             sampling_time=SYSTEM.sampling_time)
-        _ROLLOUTS[kind, eps] = jax.jit(lambda x0s, keys: loop.batch_rollout(x0s, keys, STEPS))
-    return _ROLLOUTS[kind, eps]
+        return jax.jit(lambda x0s, keys: loop.batch_rollout(x0s, keys, STEPS))
+    return rollout_of
 
 
 # the constant bias and PGD in the default run, the mirrored bias and uniform noise with -m slow
@@ -49,10 +53,10 @@ def rollout(value_fn, kind, eps):
 @settings(max_examples=8, deadline=None)
 @given(x0=st.lists(st.floats(-1.0, 0.999), min_size=8, max_size=8),
        seed=st.integers(0, 2**31 - 1), eps=st.sampled_from([0.05, 0.2]))
-def test_true_state_stays_in_the_safe_set(scalar_value_fn, kind, x0, seed, eps):
+def test_true_state_stays_in_the_safe_set(rollout, kind, x0, seed, eps):
     x0s = jnp.asarray(np.array(x0)[:, None], jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(x0))
-    trajectory = rollout(scalar_value_fn, kind, eps)(x0s, keys)
+    trajectory = rollout(kind, eps)(x0s, keys)
     states = np.asarray(trajectory.states)
     assert np.all(np.abs(states) <= 1.0), f"left Ω*: min {states.min()}, max {states.max()}"
     # the nominal control pushes outward at full force: any rollout that came near the boundary
